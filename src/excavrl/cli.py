@@ -1,0 +1,164 @@
+"""The `excavrl` command line."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+app = typer.Typer(help="excavrl: bucket penetration into terrains of rigid objects.",
+                  no_args_is_help=True, add_completion=False)
+bench_app = typer.Typer(help="Speed benchmarks (print a table, write JSON).", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+console = Console()
+
+
+def _terrain_list(terrain: str) -> list[str]:
+    from .terrains import get_terrain, terrain_names
+
+    if terrain == "all":
+        return list(terrain_names())
+    names = [t.strip() for t in terrain.split(",") if t.strip()]
+    for n in names:
+        get_terrain(n)
+    return names
+
+
+def _fail(exc: Exception) -> None:
+    console.print(f"[red]error:[/red] {exc}")
+    raise typer.Exit(2)
+
+
+@app.command()
+def terrains() -> None:
+    """List the terrain specs."""
+    from .terrains import get_terrain, terrain_names
+
+    table = Table(title="excavrl terrains")
+    table.add_column("id", no_wrap=True)
+    for col in ("model", "shape", "sim size (mm)", "real size (mm)", "density kg/m^3",
+                "friction", "held out", "description"):
+        table.add_column(col)
+    for name in terrain_names():
+        s = get_terrain(name)
+        size = ("-" if s.model == "rft" else
+                f"{1e3 * s.size_range_m[0]:.0f}-{1e3 * s.size_range_m[1]:.0f}")
+        real = f"{1e3 * s.physical_size_range_m[0]:.2g}-{1e3 * s.physical_size_range_m[1]:.2g}"
+        dens = "-" if s.model == "rft" else f"{s.density_kg_m3:.0f}"
+        fric = f"RFT zeta={s.rft_scale}" if s.model == "rft" else f"{s.friction}"
+        table.add_row(name, s.model, s.shape or "-", size, real, dens, fric,
+                      "yes" if s.held_out else "", s.description)
+    console.print(table)
+
+
+@app.command("check-sim")
+def check_sim_cmd(
+    episodes: Annotated[int, typer.Option(help="Episodes per policy per terrain.")] = 20,
+    random_episodes: Annotated[int, typer.Option(help="Random-action episodes in total.")] = 200,
+    terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all'.")] = "all",
+    workers: Annotated[int, typer.Option(help="Worker processes (default: CPU cores).")] = 0,
+    json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
+) -> None:
+    """Measure the testbed's phenomena and stability per terrain."""
+    from .experiments.check_sim import check_sim
+    from .experiments.parallel import default_workers
+
+    if episodes < 1 or random_episodes < 0:
+        _fail(ValueError("--episodes must be >= 1 and --random-episodes >= 0."))
+    try:
+        names = _terrain_list(terrain)
+    except ValueError as exc:
+        _fail(exc)
+    report = check_sim(names, episodes, random_episodes, workers or default_workers(), json_path)
+    table = Table(title=f"check-sim ({episodes} episodes per policy)")
+    cols = ["vertical_downward_jam_rate", "scripted_success_rate", "scripted_jam_rate",
+            "scripted_mean_steps", "scripted_return_mean", "scripted_return_std",
+            "mean_max_contact_force_N", "realtime_factor", "unstable_episodes"]
+    table.add_column("terrain")
+    for c in cols:
+        table.add_column(c.replace("_", " "))
+    for t, row in report["terrains"].items():
+        table.add_row(t, *[f"{row[c]:.3g}" if isinstance(row[c], float) else str(row[c])
+                           for c in cols])
+    console.print(table)
+    if json_path:
+        console.print(f"wrote {json_path}")
+
+
+@bench_app.command("sim")
+def bench_sim_cmd(
+    episodes: Annotated[int, typer.Option(help="Scripted episodes per terrain.")] = 3,
+    terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all'.")] = "all",
+    json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
+) -> None:
+    """Real-time factor per terrain on one core, time split and peak memory."""
+    from .experiments.bench_sim import bench_sim
+
+    try:
+        names = _terrain_list(terrain)
+    except ValueError as exc:
+        _fail(exc)
+    report = bench_sim(names, episodes, json_path)
+    table = Table(title="bench sim (one core)")
+    cols = ["realtime_factor", "ms_per_physics_step", "mj_step_share", "collision_share",
+            "solver_share", "mean_contacts", "dynamic_particles", "peak_rss_MB"]
+    table.add_column("terrain")
+    for c in cols:
+        table.add_column(c.replace("_", " "))
+    for t, row in report["terrains"].items():
+        table.add_row(t, *["-" if row[c] is None else f"{row[c]:.3g}" for c in cols])
+    console.print(table)
+    if json_path:
+        console.print(f"wrote {json_path}")
+
+
+@app.command()
+def render(
+    terrain: Annotated[str, typer.Option(help="Terrain id.")] = "marble_chips",
+    policy: Annotated[str, typer.Option(help="vertical_downward | scripted | random")] = "scripted",
+    out: Annotated[str, typer.Option(help=".png filmstrip, .mp4 video, or a folder of PNGs.")] = "penetration.png",
+    seed: Annotated[int, typer.Option(help="Episode seed.")] = 0,
+) -> None:
+    """Render one penetration."""
+    from .experiments.render import render_episode
+
+    try:
+        _terrain_list(terrain)
+        result = render_episode(terrain, policy, out, seed)
+    except (ValueError, RuntimeError) as exc:
+        _fail(exc)
+    console.print(f"wrote {result['out']} ({result['frames']} frames; "
+                  f"success={result['success']} jammed={result['jammed']} "
+                  f"steps={result['steps']})")
+
+
+@app.command()
+def episode(
+    terrain: Annotated[str, typer.Option(help="Terrain id.")] = "sand",
+    policy: Annotated[str, typer.Option(help="vertical_downward | scripted | random")] = "scripted",
+    seed: Annotated[int, typer.Option(help="Episode seed.")] = 0,
+) -> None:
+    """Run one episode and print its summary as JSON (the quickest smoke test)."""
+    import gymnasium as gym
+
+    import excavrl  # noqa: F401
+
+    from .policies.baselines import make_policy
+    from .policies.rollout import run_episode
+
+    try:
+        _terrain_list(terrain)
+        pol = make_policy(policy)
+    except ValueError as exc:
+        _fail(exc)
+    env = gym.make("excavrl/Penetration-v0", terrain=terrain)
+    result = run_episode(env, pol, seed).to_dict()
+    result.pop("depth_trace_m")
+    console.print_json(json.dumps(result))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

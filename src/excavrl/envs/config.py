@@ -1,0 +1,77 @@
+"""Configuration of the penetration task (validated at construction)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+from ..control.reflex import ReflexConfig
+from ..control.wrench import WrenchSensorConfig
+from ..scene.bucket import ImpedanceGains
+from ..scene.config import SceneConfig
+from ..terrains import get_terrain
+
+
+@dataclass(frozen=True)
+class PenetrationConfig:
+    """The episode, the reward and everything below them."""
+
+    terrain: str = "marble_chips"  # terrain id (see `excavrl terrains`)
+    agent_rate_hz: float = 10.0  # policy decisions per second
+    horizon_steps: int = 150  # truncation: 15 s at 10 Hz (demonstrations take 4-12 s)
+    target_depth_m: float = 0.05  # d_target: success when the teeth are this deep
+    depth_weight: float = 400.0  # w_1 of the paper
+    force_weight: float = 0.0004  # w_2 of the paper, on ||(F_x, F_z, M_pitch)||^2
+    contact_threshold_N: float = 3.0  # the approach stops when ||F|| exceeds this
+    approach_speed_m_s: float = 0.03  # slow descent before the episode starts
+    contact_region_m: float = 0.10  # first contact x drawn uniformly over this extent
+    bed_pool_size: int = 8  # distinct settled beds per terrain (cached on disk)
+    # Workspace of the reference relative to the origin: the robot will not go further.
+    workspace_x_m: float = 0.06
+    workspace_up_m: float = 0.05
+    workspace_down_m: float = 0.10
+    workspace_pitch_rad: float = 0.35
+    min_depth_for_bound_m: float = -0.15  # lowest depth assumed by the per-step reward floor
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    gains: ImpedanceGains = field(default_factory=ImpedanceGains)
+    sensor: WrenchSensorConfig = field(default_factory=WrenchSensorConfig)
+    reflex: ReflexConfig = field(default_factory=ReflexConfig)
+
+    def __post_init__(self) -> None:
+        get_terrain(self.terrain)  # raises with the list of valid ids
+        checks = {
+            "agent_rate_hz": 0 < self.agent_rate_hz <= 100,
+            "horizon_steps": 1 <= self.horizon_steps <= 10000,
+            "target_depth_m": 0 < self.target_depth_m <= 0.5 * self.scene.fill_height_m + 0.03,
+            "depth_weight": self.depth_weight >= 0,
+            "force_weight": self.force_weight >= 0,
+            "contact_threshold_N": 0 < self.contact_threshold_N < 40,
+            "approach_speed_m_s": 0 < self.approach_speed_m_s <= 0.1,
+            "contact_region_m": 0 <= self.contact_region_m <= 0.5 * self.scene.tray_length_m,
+            "bed_pool_size": 1 <= self.bed_pool_size <= 10000,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(
+                    f"PenetrationConfig.{name}={getattr(self, name)!r} is out of range; "
+                    "see the field's comment in excavrl/envs/config.py for valid values."
+                )
+        steps = 1.0 / (self.agent_rate_hz * self.scene.timestep_s)
+        if abs(steps - round(steps)) > 1e-6:
+            raise ValueError(
+                f"agent_rate_hz={self.agent_rate_hz} and timestep_s={self.scene.timestep_s} "
+                f"give {steps:.3f} physics steps per agent step; choose them so it is an integer."
+            )
+
+    @property
+    def substeps(self) -> int:
+        """Physics (= controller) steps per agent step."""
+        return int(round(1.0 / (self.agent_rate_hz * self.scene.timestep_s)))
+
+    def step_cost_bound(self) -> float:
+        """Largest per-step cost of a non-jammed step (the reward's floor is its negative)."""
+        th = self.reflex.thresholds()
+        depth_gap = self.target_depth_m - self.min_depth_for_bound_m
+        return float(self.depth_weight * depth_gap**2 + self.force_weight * (th**2).sum())
+
+    def to_dict(self) -> dict:
+        return asdict(self)

@@ -1,0 +1,95 @@
+"""`excavrl bench sim`: real-time factor per terrain on one core, where the time goes,
+and the peak memory of one simulation process.
+
+Each terrain runs in a fresh process (so its peak RSS is its own), scripted episodes on
+cached beds. Time split: MuJoCo's own timers (collision, constraint solver, rest of
+mj_step) versus everything else in the agent step (Python control loop, RFT, wrench).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import resource
+import time
+
+import numpy as np
+
+from .parallel import progress_bar
+from .provenance import versions, write_json_atomic
+
+
+def _bench_one(terrain: str, episodes: int, queue) -> None:
+    import mujoco
+
+    from ..policies.baselines import make_policy
+    from .parallel import env_for
+
+    env = env_for(terrain)
+    base = env.unwrapped
+    policy = make_policy("scripted")
+    sim = wall = step_s = coll_s = solver_s = 0.0
+    physics_steps = 0
+    contacts = []
+    for ep in range(episodes):
+        obs, info = env.reset(seed=5000 + ep)
+        policy.reset(np.random.default_rng(ep))
+        d = base.scene.data
+        timers0 = [d.timer[i].duration for i in range(len(d.timer))]
+        sim0 = d.time
+        t0 = time.perf_counter()
+        done = False
+        while not done:
+            obs, r, term, trunc, info = env.step(policy.act(obs))
+            contacts.append(d.ncon)
+            done = term or trunc
+        wall += time.perf_counter() - t0
+        sim += d.time - sim0
+        physics_steps += int(round((d.time - sim0) / base.scene.model.opt.timestep))
+        T = mujoco.mjtTimer
+        step_s += d.timer[T.mjTIMER_STEP].duration - timers0[T.mjTIMER_STEP]
+        coll_s += d.timer[T.mjTIMER_POS_COLLISION].duration - timers0[T.mjTIMER_POS_COLLISION]
+        solver_s += d.timer[T.mjTIMER_CONSTRAINT].duration - timers0[T.mjTIMER_CONSTRAINT]
+    # MuJoCo timers are in ms only when the timer callback is set; fall back to wall split.
+    queue.put({
+        "terrain": terrain,
+        "realtime_factor": sim / wall,
+        "ms_per_physics_step": 1e3 * wall / max(physics_steps, 1),
+        "mj_step_share": min(1.0, step_s / max(wall, 1e-9)) if step_s else None,
+        "collision_share": coll_s / max(step_s, 1e-9) if step_s else None,
+        "solver_share": solver_s / max(step_s, 1e-9) if step_s else None,
+        "mean_contacts": float(np.mean(contacts)),
+        "dynamic_particles": base.scene.n_dynamic_particles,
+        "peak_rss_MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "episodes": episodes,
+        "sim_seconds": sim,
+    })
+
+
+def _enable_timers() -> None:
+    import mujoco
+
+    mujoco.set_mjcb_time(time.perf_counter)
+
+
+def _run(terrain: str, episodes: int, queue) -> None:
+    _enable_timers()
+    _bench_one(terrain, episodes, queue)
+
+
+def bench_sim(terrains: list[str], episodes: int, json_path: str | None) -> dict:
+    ctx = mp.get_context("spawn")
+    rows = []
+    with progress_bar() as progress:
+        bar = progress.add_task("bench sim", total=len(terrains))
+        for t in terrains:
+            q = ctx.Queue()
+            p = ctx.Process(target=_run, args=(t, episodes, q))
+            p.start()
+            rows.append(q.get())
+            p.join()
+            progress.advance(bar)
+    report = {"terrains": {r["terrain"]: r for r in rows}, "versions": versions(),
+              "goal_realtime_factor": 5.0, "goal_peak_rss_MB": 300.0}
+    if json_path:
+        write_json_atomic(json_path, report)
+    return report

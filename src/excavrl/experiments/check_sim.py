@@ -1,0 +1,115 @@
+"""`excavrl check-sim`: does the testbed show the paper's phenomena, stably?
+
+Per terrain: vertical-downward jam rate, the scripted demonstrator's success, jam rate,
+length and return spread, contact forces, real-time factor; across all terrains:
+random-action episodes counted for instability and MuJoCo warnings; and whether one
+fixed action sequence gives different outcomes on different beds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..envs import PenetrationConfig
+from ..policies.baselines import make_policy
+from ..policies.rollout import run_episode
+from ..scene.beds import get_bed
+from ..terrains import get_terrain
+from .parallel import env_for, run_tasks
+from .provenance import versions, write_json_atomic
+
+FIXED_SEQUENCE_SEED = 12345  # the fixed action sequence of the distribution check
+
+
+def _episode(task) -> dict:
+    terrain, policy, seed, fixed = task
+    env = env_for(terrain)
+    actions = None
+    if fixed:
+        rng = np.random.default_rng(FIXED_SEQUENCE_SEED)
+        actions = rng.uniform(-1, 1, size=(150, 8)).astype(np.float32)
+        actions[:, 6] = rng.uniform(-1.0, -0.3, size=150)  # mostly downward
+    r = run_episode(env, make_policy("scripted" if fixed else policy), seed, actions=actions)
+    out = r.to_dict()
+    out["policy"] = policy
+    out.pop("depth_trace_m")
+    out["fixed"] = fixed
+    return out
+
+
+def _bed(task) -> int:
+    terrain, seed = task
+    cfg = PenetrationConfig(terrain=terrain)
+    get_bed(get_terrain(terrain), cfg.scene, seed)
+    return seed
+
+
+def prepare_beds(terrains, workers: int) -> None:
+    """Settle (or verify) every cached bed before episodes start using them."""
+    pool = PenetrationConfig().bed_pool_size
+    tasks = [(t, s) for t in terrains if get_terrain(t).model == "particles" for s in range(pool)]
+    if tasks:
+        run_tasks(_bed, tasks, workers, "settling beds")
+
+
+def _stats(rows: list[dict]) -> dict:
+    ret = np.array([r["episode_return"] for r in rows])
+    return {
+        "n": len(rows),
+        "success_rate": float(np.mean([r["success"] for r in rows])),
+        "jam_rate": float(np.mean([r["jammed"] for r in rows])),
+        "mean_steps": float(np.mean([r["steps"] for r in rows])),
+        "return_mean": float(ret.mean()),
+        "return_std": float(ret.std()),
+        "mean_max_contact_force_N": float(np.mean([r["max_contact_force_N"] for r in rows])),
+    }
+
+
+def check_sim(terrains: list[str], episodes: int, random_episodes: int, workers: int,
+              json_path: str | None) -> dict:
+    prepare_beds(terrains, workers)
+    tasks = []
+    for t in terrains:
+        tasks += [(t, "vertical_downward", 1000 + s, False) for s in range(episodes)]
+        tasks += [(t, "scripted", 2000 + s, False) for s in range(episodes)]
+        tasks += [(t, "actions", 3000 + s, True) for s in range(min(episodes, 5))]
+    per = max(1, int(np.ceil(random_episodes / len(terrains))))
+    tasks += [(t, "random", 4000 + s, False) for t in terrains for s in range(per)]
+    rows = run_tasks(_episode, tasks, workers, "check-sim episodes")
+    report: dict = {"terrains": {}, "versions": versions(),
+                    "config": {"episodes": episodes, "random_episodes": per * len(terrains),
+                               "env": PenetrationConfig().to_dict()}}
+    for t in terrains:
+        mine = [r for r in rows if r["terrain"] == t]
+        vd = _stats([r for r in mine if r["policy"] == "vertical_downward"])
+        sc = _stats([r for r in mine if r["policy"] == "scripted"])
+        fixed = [r for r in mine if r["fixed"]]
+        rnd = [r for r in mine if r["policy"] == "random"]
+        sim = sum(r["sim_time_s"] for r in mine)
+        wall = sum(r["wall_time_s"] for r in mine)
+        report["terrains"][t] = {
+            "vertical_downward_jam_rate": vd["jam_rate"],
+            "vertical_downward_success_rate": vd["success_rate"],
+            "vertical_downward_mean_max_contact_force_N": vd["mean_max_contact_force_N"],
+            "scripted_success_rate": sc["success_rate"],
+            "scripted_jam_rate": sc["jam_rate"],
+            "scripted_mean_steps": sc["mean_steps"],
+            "scripted_return_mean": sc["return_mean"],
+            "scripted_return_std": sc["return_std"],
+            "scripted_return_std_over_abs_mean": sc["return_std"] / max(abs(sc["return_mean"]), 1e-9),
+            "mean_max_contact_force_N": float(np.mean([r["max_contact_force_N"] for r in mine
+                                                       if not r["fixed"]])),
+            "fixed_sequence_final_depth_std_m": float(np.std([r["final_depth_m"] for r in fixed])),
+            "fixed_sequence_return_std": float(np.std([r["episode_return"] for r in fixed])),
+            "fixed_sequence_beds": sorted({r["bed"] for r in fixed}),
+            "realtime_factor": sim / max(wall, 1e-9),
+            "unstable_episodes": int(sum(r["unstable"] for r in mine)),
+            "random_episodes": len(rnd),
+            "random_unstable_episodes": int(sum(r["unstable"] for r in rnd)),
+            "mujoco_warnings": int(sum(r["mujoco_warnings"] for r in mine)),
+            "mean_dynamic_particles": float(np.mean([r["n_dynamic_particles"] for r in mine])),
+        }
+    report["unstable_reasons"] = sorted({r["unstable_reason"] for r in rows if r["unstable"]})
+    if json_path:
+        write_json_atomic(json_path, report)
+    return report

@@ -1,0 +1,60 @@
+"""Episodes over worker processes, with one environment per terrain per worker.
+
+Each worker runs single-threaded physics; with two cores, two workers is the measured
+optimum (more only oversubscribes). Results do not depend on the worker count: every
+episode is fully determined by its (terrain, policy, seed).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from collections.abc import Callable, Iterable
+
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+
+_ENVS: dict = {}
+
+
+def default_workers() -> int:
+    return max(1, os.cpu_count() or 1)
+
+
+def progress_bar() -> Progress:
+    return Progress("[progress.description]{task.description}", BarColumn(),
+                    MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
+
+
+def env_for(terrain: str):
+    """A cached environment of this process for `terrain`."""
+    import gymnasium as gym
+
+    import excavrl  # noqa: F401  (registers the env)
+
+    if terrain not in _ENVS:
+        _ENVS[terrain] = gym.make("excavrl/Penetration-v0", terrain=terrain)
+    return _ENVS[terrain]
+
+
+def run_tasks(fn: Callable, tasks: Iterable, workers: int, description: str) -> list:
+    """Map `fn` over tasks (in a pool when workers > 1), showing a progress bar."""
+    tasks = list(tasks)
+    results = []
+    with progress_bar() as progress:
+        bar = progress.add_task(description, total=len(tasks))
+        if workers <= 1 or len(tasks) <= 1:
+            for t in tasks:
+                results.append(fn(t))
+                progress.advance(bar)
+        else:
+            with mp.get_context("fork").Pool(workers) as pool:
+                for r in pool.imap(fn, tasks):
+                    results.append(r)
+                    progress.advance(bar)
+    return results

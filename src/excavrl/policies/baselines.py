@@ -1,0 +1,105 @@
+"""Baseline policies: the paper's fixed vertical plunge and its scripted demonstrator."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..primitives import PARAMETER_HIGH, PARAMETER_LOW, params_to_action
+
+
+class VerticalDownward:
+    """The fixed straight-down trajectory: a constant reference velocity, no reactions."""
+
+    name = "vertical_downward"
+    raw_velocity = True
+
+    def __init__(self, speed_m_s: float = 0.02):
+        if not 0 < speed_m_s <= 0.1:
+            raise ValueError(f"speed_m_s={speed_m_s} is invalid: expected (0, 0.1] m/s.")
+        self.velocity = np.array([0.0, -speed_m_s, 0.0])
+
+    def reset(self, rng: np.random.Generator) -> None:
+        pass
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return self.velocity
+
+
+@dataclass(frozen=True)
+class ScriptedRules:
+    """The rule-based strategy of the scripted demonstrator (all values documented)."""
+
+    down_probability: float = 0.8  # chance of choosing a downward v_z in a normal step
+    back_off_force_N: float = 45.0  # above this F_z the demonstrator tends to back off
+    back_off_probability: float = 0.6  # chance of an upward v_z when F_z is high
+    sweep_segment_steps: tuple[int, int] = (3, 8)  # keep a sweep direction this many steps
+    rotate_probability: float = 0.5  # chance of rotating at all in a step
+
+
+class Scripted:
+    """The paper's scripted demonstrator: Table 1 parameters sampled uniformly inside a rule.
+
+    Every step draws all eight parameters uniformly from Table 1, then applies three
+    rules: (1) v_z is drawn from the downward half with probability `down_probability`
+    (from the upward half otherwise) unless the measured F_z exceeds `back_off_force_N`,
+    when it backs off with probability `back_off_probability`; (2) the sweep keeps one
+    direction for a random 3-8 steps so it really sweeps; (3) it rotates in half the
+    steps. Safe (the primitives' limits do the rest) but slow and erratic: sub-optimal.
+    """
+
+    name = "scripted"
+    raw_velocity = False
+
+    def __init__(self, rules: ScriptedRules = ScriptedRules()):
+        self.rules = rules
+        self.rng = np.random.default_rng(0)
+        self._sweep_sign = 1.0
+        self._sweep_left = 0
+
+    def reset(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self._sweep_sign = float(rng.choice([-1.0, 1.0]))
+        self._sweep_left = int(rng.integers(*self.rules.sweep_segment_steps, endpoint=True))
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        r, rng = self.rules, self.rng
+        p = rng.uniform(PARAMETER_LOW, PARAMETER_HIGH)
+        if self._sweep_left <= 0:
+            self._sweep_sign = -self._sweep_sign
+            self._sweep_left = int(rng.integers(*r.sweep_segment_steps, endpoint=True))
+        self._sweep_left -= 1
+        p[0] = self._sweep_sign * abs(p[0])
+        if rng.random() > r.rotate_probability:
+            p[3] = 0.0
+        fz = float(obs[7])
+        p_down = 1.0 - r.back_off_probability if fz > r.back_off_force_N else r.down_probability
+        p[6] = -abs(p[6]) if rng.random() < p_down else abs(p[6])
+        return params_to_action(p).astype(np.float32)
+
+
+class RandomActions:
+    """Uniform random actions in [-1, 1]^8: the stability stress test."""
+
+    name = "random"
+    raw_velocity = False
+
+    def __init__(self):
+        self.rng = np.random.default_rng(0)
+
+    def reset(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return self.rng.uniform(-1.0, 1.0, size=8).astype(np.float32)
+
+
+POLICIES = {"vertical_downward": VerticalDownward, "scripted": Scripted, "random": RandomActions}
+
+
+def make_policy(name: str):
+    try:
+        return POLICIES[name]()
+    except KeyError:
+        raise ValueError(f"Unknown policy {name!r}. Valid policies: {', '.join(POLICIES)}.") from None

@@ -1,0 +1,181 @@
+"""Assemble tray, particles and bucket into one MuJoCo model with MjSpec.
+
+Everything is referred to by name. Particle bodies are named `p{i}` (dynamic) and
+their geoms `pg{i}`; frozen particles are static geoms `pf{i}` of the world body.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from ..terrains.particles import ParticleShapes
+from ..terrains.spec import TerrainSpec
+from .bucket import ImpedanceGains, add_bucket, add_impedance
+from .config import SceneConfig
+
+_GEOM = mujoco.mjtGeom
+WALL_THICKNESS_M = 0.01
+TRAY_HEIGHT_M = 0.16
+
+_COLORS = {
+    "sand": (0.86, 0.74, 0.52, 1.0),
+    "pea_pebbles": (0.62, 0.58, 0.52, 1.0),
+    "marble_chips": (0.93, 0.93, 0.9, 1.0),
+    "red_mulch": (0.55, 0.2, 0.12, 1.0),
+    "wood_blocks": (0.8, 0.62, 0.38, 1.0),
+    "fragmented_rocks": (0.45, 0.45, 0.47, 1.0),
+}
+
+
+def terrain_rgba(spec: TerrainSpec) -> tuple[float, float, float, float]:
+    return _COLORS.get(spec.name, (0.6, 0.5, 0.4, 1.0))
+
+
+def set_options(spec: mujoco.MjSpec, cfg: SceneConfig, timestep_s: float | None = None) -> None:
+    """Solver settings chosen by measurement (docs/physics.md, 'Solver')."""
+    opt = spec.option
+    opt.timestep = cfg.timestep_s if timestep_s is None else timestep_s
+    opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    opt.solver = mujoco.mjtSolver.mjSOL_CG
+    opt.iterations = cfg.solver_iterations
+    opt.ls_iterations = 6
+    spec.visual.global_.offwidth = 1280
+    spec.visual.global_.offheight = 960
+
+
+def add_tray(spec: mujoco.MjSpec, cfg: SceneConfig, slab_width_m: float,
+             front_alpha: float = 0.12) -> None:
+    """Tray bottom and four walls; the -y wall is see-through for the camera."""
+    wb = spec.worldbody
+    L, W, H, t = cfg.tray_length_m, slab_width_m, TRAY_HEIGHT_M, WALL_THICKNESS_M
+    fr = (cfg.wall_friction, 0.005, 0.0001)
+    parts = {
+        "tray_bottom": ((0, 0, -t / 2), (L / 2 + t, W / 2 + t, t / 2), 1.0),
+        "tray_wall_back": ((0, W / 2 + t / 2, H / 2), (L / 2 + t, t / 2, H / 2), 1.0),
+        "tray_wall_front": ((0, -W / 2 - t / 2, H / 2), (L / 2 + t, t / 2, H / 2), front_alpha),
+        "tray_wall_east": ((L / 2 + t / 2, 0, H / 2), (t / 2, W / 2, H / 2), 1.0),
+        "tray_wall_west": ((-L / 2 - t / 2, 0, H / 2), (t / 2, W / 2, H / 2), 1.0),
+    }
+    for name, (pos, size, alpha) in parts.items():
+        wb.add_geom(name=name, type=_GEOM.mjGEOM_BOX, pos=pos, size=size, friction=fr,
+                    rgba=(0.35, 0.38, 0.42, alpha))
+    wb.add_geom(name="floor_visual", type=_GEOM.mjGEOM_PLANE, pos=(0, 0, -t), size=(1, 1, 0.01),
+                contype=0, conaffinity=0, rgba=(0.82, 0.83, 0.85, 1))
+    wb.add_light(name="key_light", pos=(0.1, -0.6, 0.8), dir=(-0.1, 0.6, -0.8),
+                 diffuse=(0.8, 0.8, 0.8), castshadow=False)
+    wb.add_light(name="fill_light", pos=(0, 0, 1.0), dir=(0, 0, -1), diffuse=(0.4, 0.4, 0.4),
+                 castshadow=False)
+
+
+def _particle_geom_kwargs(terrain: TerrainSpec, shapes: ParticleShapes, i: int, mesh: str | None):
+    kw = dict(
+        friction=(terrain.friction, 0.005, 0.0001),
+        solref=(terrain.solref_timeconst_s, terrain.solref_dampratio),
+        density=terrain.density_kg_m3,
+        rgba=terrain_rgba(terrain),
+        condim=3,
+    )
+    if shapes.shape == "capsule":
+        kw.update(type=_GEOM.mjGEOM_CAPSULE, size=shapes.size[i])
+    elif shapes.shape == "box":
+        kw.update(type=_GEOM.mjGEOM_BOX, size=shapes.size[i])
+    else:
+        kw.update(type=_GEOM.mjGEOM_MESH, meshname=mesh)
+    return kw
+
+
+def add_particles(spec: mujoco.MjSpec, terrain: TerrainSpec, shapes: ParticleShapes,
+                  pos: np.ndarray, quat: np.ndarray, dynamic: np.ndarray) -> None:
+    """Add particles; `dynamic[i]` False makes particle i static world geometry."""
+    rng_shade = np.random.default_rng(len(shapes))
+    for i in range(len(shapes)):
+        mesh = None
+        if shapes.shape == "hull":
+            mesh = f"hull{i}"
+            spec.add_mesh(name=mesh, uservert=shapes.hull_vertices[i].ravel().tolist())
+        kw = _particle_geom_kwargs(terrain, shapes, i, mesh)
+        shade = 0.85 + 0.3 * rng_shade.random()
+        kw["rgba"] = tuple(min(1.0, c * shade) for c in kw["rgba"][:3]) + (1.0,)
+        if dynamic[i]:
+            body = spec.worldbody.add_body(name=f"p{i}", pos=pos[i], quat=quat[i])
+            body.add_freejoint(name=f"pj{i}")
+            body.add_geom(name=f"pg{i}", **kw)
+        else:
+            kw.pop("density")
+            spec.worldbody.add_geom(name=f"pf{i}", pos=pos[i], quat=quat[i], **kw)
+
+
+def add_camera(spec: mujoco.MjSpec, center_x: float, height: float) -> None:
+    """A side camera looking through the transparent front wall (+y direction)."""
+    spec.worldbody.add_camera(name="side", pos=(center_x, -0.42, height + 0.02),
+                              xyaxes=(1, 0, 0, 0, 0.08, 1), fovy=40)
+
+
+@dataclass
+class Scene:
+    """A compiled episode scene and the handles the controller needs."""
+
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    dof: np.ndarray  # dof addresses of slide_x, slide_z, hinge_pitch
+    qpos: np.ndarray  # qpos addresses of the same joints
+    teeth_site: int
+    bucket_body: int
+    bucket_geoms: np.ndarray
+    n_dynamic_particles: int
+    slab_width_m: float
+    tray_length_m: float
+    gains: ImpedanceGains
+
+
+def build_scene(cfg: SceneConfig, gains: ImpedanceGains, terrain: TerrainSpec,
+                shapes: ParticleShapes | None, pos: np.ndarray | None, quat: np.ndarray | None,
+                slab_width_m: float, active_center_x: float | None = None,
+                with_bucket: bool = True) -> Scene | mujoco.MjModel:
+    """Compile tray + particles (+ bucket) into a model ready to step.
+
+    Particles farther than `cfg.active_half_length_m` from `active_center_x`, or in the
+    bottom layer, are frozen (static); None keeps every particle dynamic (settling).
+    Without the bucket (settling) the bare compiled model is returned.
+    """
+    spec = mujoco.MjSpec()
+    spec.modelname = f"excavrl_{terrain.name}"
+    set_options(spec, cfg)
+    add_tray(spec, cfg, slab_width_m)
+    n_dyn = 0
+    if shapes is not None and len(shapes):
+        if active_center_x is None:
+            dynamic = np.ones(len(shapes), bool)
+        else:
+            dynamic = (np.abs(pos[:, 0] - active_center_x) < cfg.active_half_length_m) & (
+                pos[:, 2] > cfg.frozen_bottom_m)
+        n_dyn = int(dynamic.sum())
+        add_particles(spec, terrain, shapes, pos, quat, dynamic)
+    if not with_bucket:
+        return spec.compile()
+    add_bucket(spec, cfg.bucket, gains)
+    add_camera(spec, 0.0 if active_center_x is None else active_center_x, cfg.fill_height_m)
+    # Compile once to learn the bucket's mass, then add the impedance actuators.
+    probe = spec.compile()
+    bid = mujoco.mj_name2id(probe, mujoco.mjtObj.mjOBJ_BODY, "bucket")
+    mass = float(probe.body_mass[bid])
+    ipos = probe.body_ipos[bid]
+    pitch_inertia = float(probe.body_inertia[bid].max() + mass * (ipos[0] ** 2 + ipos[2] ** 2))
+    add_impedance(spec, gains, mass, pitch_inertia)
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j)
+            for j in ("slide_x", "slide_z", "hinge_pitch")]
+    bucket_geoms = np.flatnonzero(model.geom_bodyid == bid)
+    return Scene(
+        model=model, data=data,
+        dof=np.array([model.jnt_dofadr[j] for j in jids]),
+        qpos=np.array([model.jnt_qposadr[j] for j in jids]),
+        teeth_site=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "teeth"),
+        bucket_body=bid, bucket_geoms=bucket_geoms, n_dynamic_particles=n_dyn,
+        slab_width_m=slab_width_m, tray_length_m=cfg.tray_length_m, gains=gains,
+    )

@@ -1,0 +1,134 @@
+"""The six terrains of the paper, as data.
+
+Simulated particle sizes are coarse-grained relative to the real materials
+(`physical_size_range_m`): a 1 kHz rigid-body simulation pays for every contact, and a
+bed of true 6-10 mm pebbles would hold thousands of bodies. Coarse-grained DEM (Sakai &
+Koshizuka 2009) keeps density, friction and shape while enlarging particles; the size
+ordering of the materials is kept. Numbers and sources: docs/physics.md.
+"""
+
+from __future__ import annotations
+
+from .spec import TerrainSpec
+
+TRAINING_TERRAINS = ("sand", "pea_pebbles", "marble_chips", "red_mulch", "wood_blocks")
+HELD_OUT_TERRAINS = ("fragmented_rocks",)
+
+_TERRAINS: dict[str, TerrainSpec] = {}
+
+
+def register(spec: TerrainSpec, *, replace: bool = False) -> TerrainSpec:
+    """Make a terrain available by id to the environment, the cache and the CLI."""
+    if spec.name in _TERRAINS and not replace:
+        raise ValueError(
+            f"Terrain {spec.name!r} is already registered; pass replace=True to override it."
+        )
+    _TERRAINS[spec.name] = spec
+    return spec
+
+
+def get_terrain(name: str) -> TerrainSpec:
+    """The spec of terrain `name`, or an error listing the valid ids."""
+    try:
+        return _TERRAINS[name]
+    except KeyError:
+        raise ValueError(
+            f"Unknown terrain {name!r}. Valid terrains: {', '.join(_TERRAINS)}."
+        ) from None
+
+
+def terrain_names() -> tuple[str, ...]:
+    return tuple(_TERRAINS)
+
+
+register(TerrainSpec(
+    name="sand",
+    description="Dry sand as a continuum: resistive force theory on the bucket plates",
+    model="rft",
+    # Li, Zhang & Goldman (Science 2013) generic coefficients times zeta; zeta ~0.6 sits
+    # in the range they report for dry granular media of loose-to-medium packing.
+    rft_scale=0.6,
+    rft_scale_spread=0.15,  # packing varies between manual resets (volume fraction 0.58-0.63)
+    surface_roughness_m=0.002,  # a hand-levelled surface, +-2 mm
+    physical_size_range_m=(0.00006, 0.002),
+    sources="RFT: Li, Zhang, Goldman, Science 339 (2013); grain sizes: USDA sand classes.",
+))
+
+register(TerrainSpec(
+    name="pea_pebbles",
+    description="Rounded river pebbles (capsules), heavy, moderately rough",
+    model="particles",
+    shape="capsule",
+    size_range_m=(0.020, 0.026),  # coarse-grained x ~2.9 from 6-10 mm
+    aspect_range=(0.65, 0.9),  # diameter / length: rounded, slightly elongated
+    density_kg_m3=2650.0,  # quartz
+    friction=0.5,  # wet/dry rounded gravel, 0.4-0.6
+    solref_timeconst_s=0.004,
+    physical_size_range_m=(0.006, 0.010),
+    sources="Density: quartz 2650 kg/m^3; friction: gravel-on-gravel 0.4-0.6.",
+))
+
+register(TerrainSpec(
+    name="marble_chips",
+    description="Angular crushed marble (random convex hulls), heavy, rough",
+    model="particles",
+    shape="hull",
+    size_range_m=(0.024, 0.034),  # coarse-grained x ~1.7 from 10-25 mm
+    aspect_range=(0.6, 0.9),
+    flatness_range=(0.5, 0.75),
+    irregularity=0.3,
+    hull_points=16,  # many facets: compact, blocky chips
+    density_kg_m3=2700.0,  # calcite
+    friction=0.7,  # crushed stone 0.6-0.8
+    solref_timeconst_s=0.004,
+    physical_size_range_m=(0.010, 0.025),
+    sources="Density: calcite 2710 kg/m^3; friction: crushed limestone 0.6-0.8.",
+))
+
+register(TerrainSpec(
+    name="red_mulch",
+    description="Long thin bark strips (flat boxes), light, very rough, interlocking",
+    model="particles",
+    shape="box",
+    size_range_m=(0.035, 0.055),  # length; 20-50 mm real
+    aspect_range=(0.25, 0.4),  # width / length
+    flatness_range=(0.17, 0.24),  # thickness / length (coarse-grained: >= 6 mm for stability)
+    density_kg_m3=650.0,  # wet bark solid density 500-800
+    friction=0.85,  # fibrous bark 0.6-0.9
+    solref_timeconst_s=0.008,  # softer: light thin strips are stiff-contact unstable at 1 ms
+    physical_size_range_m=(0.020, 0.050),
+    sources="Bark density 500-800 kg/m^3 (USDA Wood Handbook); friction 0.6-0.9.",
+))
+
+register(TerrainSpec(
+    name="wood_blocks",
+    description="Toy building blocks (boxes), light, smooth",
+    model="particles",
+    shape="box",
+    size_range_m=(0.025, 0.045),
+    aspect_range=(0.5, 1.0),
+    flatness_range=(0.4, 0.8),
+    density_kg_m3=550.0,  # beech/pine 450-700
+    friction=0.4,  # planed wood on wood 0.3-0.5
+    solref_timeconst_s=0.004,
+    physical_size_range_m=(0.020, 0.050),
+    sources="Wood density 450-700 kg/m^3; wood-on-wood friction 0.3-0.5 (USDA Wood Handbook).",
+))
+
+register(TerrainSpec(
+    name="fragmented_rocks",
+    description="Large sharp irregular rock fragments (random convex hulls), wide size spread",
+    model="particles",
+    shape="hull",
+    size_range_m=(0.028, 0.060),
+    aspect_range=(0.45, 0.9),
+    flatness_range=(0.3, 0.65),
+    irregularity=0.7,
+    hull_points=9,  # few facets: sharp edges and corners
+    density_kg_m3=2700.0,  # granite/limestone
+    friction=0.75,
+    solref_timeconst_s=0.004,
+    held_out=True,
+    physical_size_range_m=(0.020, 0.060),
+    sources="Density: granite 2650-2750 kg/m^3; friction: fractured rock 0.6-0.8.",
+))

@@ -1,0 +1,126 @@
+"""Terrain specifications: one frozen record per material.
+
+A terrain is data. Adding one means writing a `TerrainSpec` and registering it
+(`excavrl.terrains.register`); the scene builder, bed cache, environment and CLI pick
+it up from there. Every physical constant carries its unit in the field name or
+comment; the values and their sources are documented in `docs/physics.md`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from typing import Literal
+
+ModelKind = Literal["particles", "rft"]
+ShapeKind = Literal["capsule", "box", "hull"]
+
+_SHAPES = ("capsule", "box", "hull")
+
+
+def _check_range(name: str, value: tuple[float, float], low: float, high: float) -> None:
+    if len(value) != 2 or not (low <= value[0] <= value[1] <= high):
+        raise ValueError(
+            f"TerrainSpec.{name}={value!r} is invalid: expected (min, max) with "
+            f"{low} <= min <= max <= {high}."
+        )
+
+
+@dataclass(frozen=True)
+class TerrainSpec:
+    """Everything the simulator needs to know about one terrain material."""
+
+    name: str  # terrain id, e.g. "marble_chips" (lower-case, underscores)
+    description: str  # one line for `excavrl terrains`
+    model: ModelKind  # "particles": rigid bodies in a tray; "rft": resistive-force continuum
+    # --- simulated particles (model == "particles") -------------------------------
+    shape: ShapeKind | None = None  # capsule (rounded), box (blocks, strips), hull (angular)
+    size_range_m: tuple[float, float] = (0.0, 0.0)  # longest dimension of a simulated particle
+    aspect_range: tuple[float, float] = (1.0, 1.0)  # middle / longest dimension
+    flatness_range: tuple[float, float] = (1.0, 1.0)  # shortest / longest dimension
+    irregularity: float = 0.0  # hull only: 0 = round, 1 = strongly irregular vertex radii
+    hull_points: int = 10  # hull only: random points whose convex hull is the particle
+    density_kg_m3: float = 2650.0  # solid density of one particle
+    friction: float = 0.5  # Coulomb sliding friction coefficient, particle-particle
+    solref_timeconst_s: float = 0.004  # contact stiffness time constant (>= 2 timesteps)
+    solref_dampratio: float = 1.0  # contact damping ratio (1 = critical)
+    physical_size_range_m: tuple[float, float] = (0.0, 0.0)  # the real material's sizes
+    # --- resistive force theory continuum (model == "rft") --------------------------
+    rft_scale: float = 0.0  # zeta: scales the generic RFT coefficients of Li et al. 2013
+    rft_scale_spread: float = 0.0  # relative per-bed variation of zeta (packing state)
+    surface_roughness_m: float = 0.0  # std of the random surface height field
+    # --- bookkeeping ----------------------------------------------------------------
+    held_out: bool = False  # excluded from training by default (unseen terrain)
+    sources: str = ""  # where the numbers come from
+    spec_version: int = 1  # bump when the physics of this terrain changes (invalidates caches)
+    extra: dict = field(default_factory=dict, compare=False, hash=False)
+
+    def __post_init__(self) -> None:
+        if not self.name or not self.name.replace("_", "").isalnum() or self.name.lower() != self.name:
+            raise ValueError(
+                f"TerrainSpec.name={self.name!r} is invalid: use lower-case letters, digits "
+                "and underscores, e.g. 'marble_chips'."
+            )
+        if self.model not in ("particles", "rft"):
+            raise ValueError(
+                f"TerrainSpec.model={self.model!r} is invalid: choose 'particles' or 'rft'."
+            )
+        if self.model == "particles":
+            if self.shape not in _SHAPES:
+                raise ValueError(
+                    f"TerrainSpec.shape={self.shape!r} is invalid for a particle terrain: "
+                    f"choose one of {', '.join(_SHAPES)}."
+                )
+            _check_range("size_range_m", self.size_range_m, 0.004, 0.2)
+            _check_range("aspect_range", self.aspect_range, 0.05, 1.0)
+            _check_range("flatness_range", self.flatness_range, 0.05, 1.0)
+            if not 0.0 <= self.irregularity <= 1.0:
+                raise ValueError(
+                    f"TerrainSpec.irregularity={self.irregularity} is invalid: expected 0..1."
+                )
+            if not 6 <= self.hull_points <= 64:
+                raise ValueError(
+                    f"TerrainSpec.hull_points={self.hull_points} is invalid: expected 6..64."
+                )
+            if not 50.0 <= self.density_kg_m3 <= 20000.0:
+                raise ValueError(
+                    f"TerrainSpec.density_kg_m3={self.density_kg_m3} is invalid: "
+                    "expected 50..20000 kg/m^3."
+                )
+            if not 0.0 < self.friction <= 2.0:
+                raise ValueError(f"TerrainSpec.friction={self.friction} is invalid: expected (0, 2].")
+            if not 0.0 < self.solref_timeconst_s <= 0.1:
+                raise ValueError(
+                    f"TerrainSpec.solref_timeconst_s={self.solref_timeconst_s} is invalid: "
+                    "expected (0, 0.1] s (and at least two physics timesteps)."
+                )
+        else:
+            if not 0.0 < self.rft_scale <= 10.0:
+                raise ValueError(
+                    f"TerrainSpec.rft_scale={self.rft_scale} is invalid for an 'rft' terrain: "
+                    "expected (0, 10]."
+                )
+            if not 0.0 <= self.rft_scale_spread < 1.0:
+                raise ValueError(
+                    f"TerrainSpec.rft_scale_spread={self.rft_scale_spread} is invalid: "
+                    "expected [0, 1)."
+                )
+            if not 0.0 <= self.surface_roughness_m <= 0.01:
+                raise ValueError(
+                    f"TerrainSpec.surface_roughness_m={self.surface_roughness_m} is invalid: "
+                    "expected 0..0.01 m."
+                )
+
+    @property
+    def mean_size_m(self) -> float:
+        """Mean longest dimension of a simulated particle (0 for continua)."""
+        return 0.5 * (self.size_range_m[0] + self.size_range_m[1])
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def content_hash(self) -> str:
+        """Hash of every physical field: a changed spec never reuses an old cached bed."""
+        payload = {k: v for k, v in self.to_dict().items() if k not in ("description", "sources")}
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]

@@ -1,0 +1,116 @@
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import excavrl  # noqa: F401
+from excavrl.envs import PenetrationConfig, PenetrationEnv
+from excavrl.primitives import params_to_action
+
+DOWN = params_to_action(np.array([0.05, 30, 0.02, 0.2, 50, 0.15, -0.02, 60])).astype(np.float32)
+
+
+def rollout(env, seed, steps=8):
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    for _ in range(steps):
+        obs, r, term, trunc, info = env.step(DOWN)
+        out.append(obs)
+        if term or trunc:
+            break
+    return np.array(out)
+
+
+def test_gymnasium_make_and_check_env():
+    env = gym.make("excavrl/Penetration-v0", terrain="sand")
+    check_env(env.unwrapped, skip_render_check=True)
+    assert env.observation_space.shape == (9,) and env.action_space.shape == (8,)
+
+
+@pytest.mark.parametrize("terrain", ["sand", "wood_blocks"])
+def test_equal_seeds_give_equal_trajectories_and_reset_ignores_history(terrain):
+    env = PenetrationEnv(terrain=terrain)
+    a = rollout(env, 7)
+    rollout(env, 99)  # some other history in between
+    b = rollout(env, 7)
+    np.testing.assert_array_equal(a, b)
+
+
+def test_observations_do_not_share_memory_and_no_element_is_constant():
+    env = PenetrationEnv(terrain="sand")
+    obs = rollout(env, 1, steps=15)
+    assert not np.shares_memory(obs[0], obs[1])
+    assert np.all(obs[1:].std(axis=0) > 0)
+
+
+def test_reward_terms_are_named_and_sum_to_the_reward():
+    env = PenetrationEnv(terrain="sand")
+    env.reset(seed=0)
+    cfg = env.config
+    for _ in range(5):
+        _, r, term, _, info = env.step(DOWN)
+        parts = info["reward_depth"] + info["reward_force"] + info["reward_floor"] + info["reward_jam"]
+        assert r == pytest.approx(parts)
+        expected_depth = -cfg.depth_weight * (cfg.target_depth_m - info["depth_m"]) ** 2
+        assert info["reward_depth"] == pytest.approx(expected_depth)
+        assert info["reward_force"] == pytest.approx(
+            -cfg.force_weight * float(np.dot(info["wrench"], info["wrench"])))
+
+
+def test_jamming_never_scores_better_than_not_jamming():
+    cfg = PenetrationConfig(terrain="sand")
+    env = PenetrationEnv(config=cfg)
+    # A jam at step t adds -bound per remaining step; any non-jammed continuation costs at
+    # most `bound` per step because the per-step reward is floored at -bound.
+    bound = cfg.step_cost_bound()
+    assert bound > 400 * 0.05**2
+    env.reset(seed=0)
+    worst = min(env.step(DOWN)[1] for _ in range(3))
+    assert worst >= -bound
+
+
+def test_vertical_plunge_jams_on_a_confined_rigid_bed():
+    env = PenetrationEnv(terrain="wood_blocks")
+    env.reset(seed=1000)
+    for _ in range(150):
+        _, _, term, trunc, info = env.step_velocity([0.0, -0.02, 0.0])
+        if term or trunc:
+            break
+    assert info["jammed"] and not info["success"]
+    assert info["max_contact_force_N"] > 100.0
+
+
+def test_bad_inputs_get_clear_errors():
+    with pytest.raises(ValueError, match="Valid terrains"):
+        gym.make("excavrl/Penetration-v0", terrain="lava")
+    with pytest.raises(ValueError, match="horizon_steps"):
+        PenetrationConfig(terrain="sand", horizon_steps=0)
+    with pytest.raises(ValueError, match="integer"):
+        PenetrationConfig(terrain="sand", agent_rate_hz=7.0)
+    env = PenetrationEnv(terrain="sand")
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(DOWN)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.full(8, np.nan, np.float32))
+    env.step(np.full(8, 3.0, np.float32))  # clipped, documented
+
+
+def test_config_is_frozen_and_records_its_values():
+    cfg = PenetrationConfig(terrain="sand")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.horizon_steps = 3
+    assert cfg.to_dict()["reflex"]["force_z_N"] == 100.0
+    assert cfg.substeps == 100
+
+
+def test_render_gives_a_picture_of_bucket_and_terrain():
+    env = PenetrationEnv(terrain="sand", render_mode="rgb_array", render_size=(120, 160))
+    env.reset(seed=0)
+    try:
+        img = env.render()
+    except RuntimeError as exc:
+        pytest.fail(f"offscreen rendering unavailable: {exc}")
+    assert img.shape == (120, 160, 3) and img.std() > 5

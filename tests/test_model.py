@@ -1,0 +1,31 @@
+"""Menagerie-style model test: every terrain compiles and runs under pseudo-random
+control with zero MuJoCo warnings and no instability."""
+
+import numpy as np
+import pytest
+
+from excavrl.envs import PenetrationEnv
+from excavrl.terrains import terrain_names
+
+KNOWN_UNSTABLE = {
+    # Open defect (issue 2): a settled hull bed can leave a rock overlapping a tray wall,
+    # which is ejected on the first steps. Strict: this test fails once it is fixed.
+    "fragmented_rocks": "settled hull bed leaves a rock inside the tray wall",
+}
+
+
+@pytest.mark.parametrize("terrain", [
+    pytest.param(t, marks=pytest.mark.xfail(strict=True, reason=KNOWN_UNSTABLE[t]))
+    if t in KNOWN_UNSTABLE else t for t in terrain_names()[:6]])
+def test_terrain_runs_under_random_control_without_warnings(terrain):
+    env = PenetrationEnv(terrain=terrain)
+    obs, info = env.reset(seed=0, options={"bed": 0})
+    assert info["approach_contact"], "the approach never touched the surface"
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        obs, r, term, trunc, info = env.step(rng.uniform(-1, 1, 8).astype(np.float32))
+        assert np.all(np.isfinite(obs)) and np.isfinite(r)
+        assert not info["unstable"], info["unstable_reason"]
+        if term or trunc:
+            break
+    assert info["mujoco_warnings"] == 0
