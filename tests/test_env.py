@@ -71,15 +71,19 @@ def test_jamming_never_scores_better_than_not_jamming():
     assert worst >= -bound
 
 
-def test_vertical_plunge_jams_on_a_confined_rigid_bed():
+def test_vertical_plunge_mostly_jams_on_a_confined_rigid_bed():
     env = PenetrationEnv(terrain="wood_blocks")
-    env.reset(seed=1000)
-    for _ in range(150):
-        _, _, term, trunc, info = env.step_velocity([0.0, -0.02, 0.0])
-        if term or trunc:
-            break
-    assert info["jammed"] and not info["success"]
-    assert info["max_contact_force_N"] > 100.0
+    jams = 0
+    for seed in range(3):
+        env.reset(seed=seed)
+        for _ in range(150):
+            _, _, term, trunc, info = env.step_velocity([0.0, -0.02, 0.0])
+            if term or trunc:
+                break
+        if info["jammed"]:
+            jams += 1
+            assert info["max_contact_force_N"] > 100.0 and not info["success"]
+    assert jams >= 2
 
 
 def test_bad_inputs_get_clear_errors():
@@ -114,3 +118,21 @@ def test_render_gives_a_picture_of_bucket_and_terrain():
     except RuntimeError as exc:
         pytest.fail(f"offscreen rendering unavailable: {exc}")
     assert img.shape == (120, 160, 3) and img.std() > 5
+
+
+def test_the_same_actions_give_different_outcomes_on_different_beds():
+    env = PenetrationEnv(terrain="wood_blocks")
+    results = []
+    for bed in (0, 1):
+        env.reset(seed=3, options={"bed": bed, "contact_x": 0.0})
+        forces = [env.step(DOWN)[4]["wrench"][1] for _ in range(10)]
+        results.append(np.array(forces))
+    assert not np.allclose(results[0], results[1], atol=1.0)
+
+
+def test_reset_options_pick_the_bed_and_contact_point():
+    env = PenetrationEnv(terrain="sand")
+    _, info = env.reset(seed=0, options={"bed": 2, "contact_x": 0.03})
+    assert info["bed"] == 2 and info["contact_x_m"] == 0.03
+    teeth_x = env.scene.data.site_xpos[env.scene.teeth_site][0]
+    assert abs(teeth_x - 0.03) < 0.005

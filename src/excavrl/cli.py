@@ -121,13 +121,17 @@ def render(
     policy: Annotated[str, typer.Option(help="vertical_downward | scripted | random")] = "scripted",
     out: Annotated[str, typer.Option(help=".png filmstrip, .mp4 video, or a folder of PNGs.")] = "penetration.png",
     seed: Annotated[int, typer.Option(help="Episode seed.")] = 0,
+    steps: Annotated[int, typer.Option(help="Stop after this many agent steps (0: whole episode).")] = 0,
+    frames: Annotated[int, typer.Option(help="Frames in a .png filmstrip.")] = 6,
 ) -> None:
     """Render one penetration."""
     from .experiments.render import render_episode
 
+    if steps < 0 or frames < 1:
+        _fail(ValueError("--steps must be >= 0 and --frames >= 1."))
     try:
         _terrain_list(terrain)
-        result = render_episode(terrain, policy, out, seed)
+        result = render_episode(terrain, policy, out, seed, max_steps=steps or None, n_strip=frames)
     except (ValueError, RuntimeError) as exc:
         _fail(exc)
     console.print(f"wrote {result['out']} ({result['frames']} frames; "

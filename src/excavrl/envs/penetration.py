@@ -23,7 +23,7 @@ import numpy as np
 
 from ..control.reflex import reflex_triggered
 from ..control.wrench import WrenchEstimator
-from ..primitives import PrimitiveExecutor, action_to_params
+from ..primitives import PARAMETER_HIGH, PrimitiveExecutor, action_to_params
 from ..scene.beds import Bed, get_bed
 from ..scene.bucket import profile_points
 from ..scene.builder import Scene, build_scene
@@ -61,7 +61,14 @@ class PenetrationEnv(gym.Env):
         self.cost_bound = config.step_cost_bound()
         self._beds: dict[int, Bed] = {}
         self._rft = RFTBucket(config.scene.bucket) if self.spec_terrain.model == "rft" else None
-        self._tip_local = profile_points(config.scene.bucket)["tip"]
+        pts = profile_points(config.scene.bucket)
+        self._tip_local = pts["tip"]
+        # Centre of what the bucket can reach (x) from the origin: its footprint, widened by
+        # the largest sweep and the teeth's arc at the largest rotation (Table 1 maxima).
+        arc = float(np.linalg.norm(pts["tip"])) * np.sin(config.workspace_pitch_rad)
+        reach_lo = pts["heel"][0] - PARAMETER_HIGH[2] - arc
+        reach_hi = pts["tip"][0] + PARAMETER_HIGH[2] + arc
+        self._reach_center_offset = float(0.5 * (reach_lo + reach_hi))
         self._renderer = None
         self.scene: Scene | None = None
         self.executor = PrimitiveExecutor()
@@ -148,9 +155,10 @@ class PenetrationEnv(gym.Env):
         self._last_bed, self._last_contact_x = bed_index, contact_x
         spec = self.spec_terrain
         wrist_x = contact_x - float(self._tip_local[0])
-        center = wrist_x + 0.5 * float(self._tip_local[0])
+        center = wrist_x + self._reach_center_offset
         self.scene = build_scene(cfg.scene, cfg.gains, spec, self._bed.shapes, self._bed.pos,
-                                 self._bed.quat, self._bed.slab_width_m, active_center_x=center)
+                                 self._bed.quat, self._bed.slab_width_m, active_center_x=center,
+                                 surface=(self._bed.surface_x_m, self._bed.surface_z_m))
         m, d = self.scene.model, self.scene.data
         self._particle_bodies = np.array([
             i for i in range(m.nbody) if mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, i)

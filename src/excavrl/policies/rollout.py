@@ -35,8 +35,13 @@ class EpisodeResult:
 
 
 def run_episode(env, policy, seed: int, actions: np.ndarray | None = None,
-                frames: list | None = None, reset_options: dict | None = None) -> EpisodeResult:
-    """Roll out `policy` (or a fixed `actions` sequence) from `env.reset(seed=seed)`."""
+                frames: list | None = None, reset_options: dict | None = None,
+                max_steps: int | None = None) -> EpisodeResult:
+    """Roll out `policy` (or a fixed `actions` sequence) from `env.reset(seed=seed)`.
+
+    `max_steps` cuts the episode short (for pictures); the result then reports the
+    state at the cut.
+    """
     base = env.unwrapped
     t0 = time.perf_counter()
     obs, info = env.reset(seed=seed, options=reset_options)
@@ -59,7 +64,7 @@ def run_episode(env, policy, seed: int, actions: np.ndarray | None = None,
         depths.append(info["depth_m"])
         if frames is not None:
             frames.append(env.render())
-        if term or trunc:
+        if term or trunc or (max_steps is not None and step >= max_steps):
             break
     return EpisodeResult(
         terrain=base.config.terrain, policy=getattr(policy, "name", "actions"), seed=seed,

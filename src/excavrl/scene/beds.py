@@ -27,7 +27,7 @@ from .bucket import ImpedanceGains
 from .builder import build_scene
 from .config import SceneConfig
 
-BED_FORMAT_VERSION = 1
+BED_FORMAT_VERSION = 2  # bump when settling or tray geometry changes
 SETTLE_TIMESTEP_S = 0.002  # settling needs no 1 kHz control: twice the step, half the cost
 SETTLE_DAMPING_PER_S = 3.0  # artificial velocity damping while settling only (1/s)
 PACKING_FRACTION = 0.55  # random loose packing, for how many particles to drop
@@ -219,11 +219,12 @@ def _settle_particles(spec: TerrainSpec, cfg: SceneConfig, seed: int,
     # Level: remove what sticks out above the fill height, then settle again.
     keep = _inside_tray(pos, cfg, slab) & (pos[:, 2] < cfg.fill_height_m)
     shapes, pos, quat = shapes.subset(keep), pos[keep], quat[keep]
+    # The final settle runs at the episode's timestep: the stored bed is an equilibrium
+    # of the physics the episodes use, not of the coarser settling step.
     model = build_scene(settle_cfg, ImpedanceGains(), spec, shapes, pos, quat, slab,
                         with_bucket=False)
-    model.opt.timestep = SETTLE_TIMESTEP_S
     data = mujoco.MjData(model)
-    _settle(model, data, 0.6)
+    _settle(model, data, 0.5)
     pos, quat = _particle_states(model, data, len(shapes))
     keep = _inside_tray(pos, cfg, slab)
     shapes, pos, quat = shapes.subset(keep), pos[keep], quat[keep]

@@ -98,7 +98,9 @@ def add_bucket(spec: mujoco.MjSpec, g: BucketGeometry, gains: ImpedanceGains) ->
         body.add_geom(name=f"bucket_side_{side}", type=mujoco.mjtGeom.mjGEOM_MESH,
                       meshname=f"bucket_side_{side}", pos=(0, y, 0),
                       density=g.steel_density_kg_m3,
-                      friction=(g.steel_friction, 0.005, 0.0001), rgba=(0.5, 0.52, 0.55, 1.0))
+                      friction=(g.steel_friction, 0.005, 0.0001),
+                      # the camera-side plate is drawn see-through (rendering only)
+                      rgba=(0.5, 0.52, 0.55, 0.45 if side == "right" else 1.0))
     # Teeth: short plates continuing the floor past the lip.
     spacing = g.width_m / g.teeth_count
     for i in range(g.teeth_count):

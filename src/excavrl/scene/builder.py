@@ -17,7 +17,7 @@ from .bucket import ImpedanceGains, add_bucket, add_impedance
 from .config import SceneConfig
 
 _GEOM = mujoco.mjtGeom
-WALL_THICKNESS_M = 0.01
+WALL_THICKNESS_M = 0.05  # thick: a deep contact never flips its normal through a wall
 TRAY_HEIGHT_M = 0.16
 
 _COLORS = {
@@ -43,6 +43,7 @@ def set_options(spec: mujoco.MjSpec, cfg: SceneConfig, timestep_s: float | None 
     opt.solver = mujoco.mjtSolver.mjSOL_CG
     opt.iterations = cfg.solver_iterations
     opt.ls_iterations = 6
+    opt.ccd_iterations = cfg.ccd_iterations
     spec.visual.global_.offwidth = 1280
     spec.visual.global_.offheight = 960
 
@@ -62,7 +63,7 @@ def add_tray(spec: mujoco.MjSpec, cfg: SceneConfig, slab_width_m: float,
     }
     for name, (pos, size, alpha) in parts.items():
         wb.add_geom(name=name, type=_GEOM.mjGEOM_BOX, pos=pos, size=size, friction=fr,
-                    rgba=(0.35, 0.38, 0.42, alpha))
+                    rgba=(0.55, 0.58, 0.62, alpha))
     wb.add_geom(name="floor_visual", type=_GEOM.mjGEOM_PLANE, pos=(0, 0, -t), size=(1, 1, 0.01),
                 contype=0, conaffinity=0, rgba=(0.82, 0.83, 0.85, 1))
     wb.add_light(name="key_light", pos=(0.1, -0.6, 0.8), dir=(-0.1, 0.6, -0.8),
@@ -111,8 +112,21 @@ def add_particles(spec: mujoco.MjSpec, terrain: TerrainSpec, shapes: ParticleSha
 
 def add_camera(spec: mujoco.MjSpec, center_x: float, height: float) -> None:
     """A side camera looking through the transparent front wall (+y direction)."""
-    spec.worldbody.add_camera(name="side", pos=(center_x, -0.42, height + 0.02),
-                              xyaxes=(1, 0, 0, 0, 0.08, 1), fovy=40)
+    spec.worldbody.add_camera(name="side", pos=(center_x, -0.55, height + 0.01),
+                              xyaxes=(1, 0, 0, 0, 0.05, 1), fovy=32)
+
+
+def add_continuum_visual(spec: mujoco.MjSpec, terrain: TerrainSpec, surface_x: np.ndarray,
+                         surface_z: np.ndarray, slab_width_m: float) -> None:
+    """Draw a continuum's surface profile as thin visual columns (no collision)."""
+    edges = np.linspace(surface_x[0], surface_x[-1], 61)
+    for k in range(60):
+        x = 0.5 * (edges[k] + edges[k + 1])
+        h = float(np.interp(x, surface_x, surface_z))
+        spec.worldbody.add_geom(
+            name=f"surface_visual_{k}", type=_GEOM.mjGEOM_BOX, pos=(x, 0, h / 2),
+            size=(0.5 * (edges[k + 1] - edges[k]), slab_width_m / 2, h / 2), contype=0,
+            conaffinity=0, group=1, rgba=terrain_rgba(terrain)[:3] + (0.55,))  # see the bucket
 
 
 @dataclass
@@ -135,7 +149,8 @@ class Scene:
 def build_scene(cfg: SceneConfig, gains: ImpedanceGains, terrain: TerrainSpec,
                 shapes: ParticleShapes | None, pos: np.ndarray | None, quat: np.ndarray | None,
                 slab_width_m: float, active_center_x: float | None = None,
-                with_bucket: bool = True) -> Scene | mujoco.MjModel:
+                with_bucket: bool = True,
+                surface: tuple[np.ndarray, np.ndarray] | None = None) -> Scene | mujoco.MjModel:
     """Compile tray + particles (+ bucket) into a model ready to step.
 
     Particles farther than `cfg.active_half_length_m` from `active_center_x`, or in the
@@ -155,6 +170,8 @@ def build_scene(cfg: SceneConfig, gains: ImpedanceGains, terrain: TerrainSpec,
                 pos[:, 2] > cfg.frozen_bottom_m)
         n_dyn = int(dynamic.sum())
         add_particles(spec, terrain, shapes, pos, quat, dynamic)
+    if surface is not None and (shapes is None or not len(shapes)):
+        add_continuum_visual(spec, terrain, surface[0], surface[1], slab_width_m)
     if not with_bucket:
         return spec.compile()
     add_bucket(spec, cfg.bucket, gains)

@@ -53,15 +53,16 @@ class SceneConfig:
     bucket: BucketGeometry = BucketGeometry()
     tray_length_m: float = 0.36  # interior, along x (the bucket's working plane)
     side_gap_m: float = 0.012  # free space between a bucket side plate and a tray wall
-    fill_height_m: float = 0.08  # bed surface above the tray bottom after levelling
+    fill_height_m: float = 0.07  # bed surface above the tray bottom: a shallow tray, 2 cm under the target
     wall_friction: float = 0.2  # smooth acrylic walls: keep the slab from carrying load
     timestep_s: float = 0.001  # physics = controller period: the 1 kHz impedance loop
-    solver_iterations: int = 10  # CG iterations (measured: more costs time, changes little)
+    solver_iterations: int = 15  # CG iterations: 10 let a still hull pile blow up, 15 held it
+    ccd_iterations: int = 8  # convex-collision iterations (MuJoCo default 35): -15% step time
     # Particles farther than this from the wrist (x) at reset, or in the bottom layer,
     # are frozen into static geometry: the bucket cannot reach them within an episode,
     # and frozen particles cost no solver time.
-    active_half_length_m: float = 0.11
-    frozen_bottom_m: float = 0.02
+    active_half_length_m: float = 0.10
+    frozen_bottom_m: float = 0.015
 
     def __post_init__(self) -> None:
         _positive("SceneConfig", tray_length_m=self.tray_length_m, side_gap_m=self.side_gap_m,
@@ -76,6 +77,8 @@ class SceneConfig:
             raise ValueError(
                 f"SceneConfig.timestep_s={self.timestep_s} is invalid: expected 1e-4..4e-3 s."
             )
+        if not 1 <= self.ccd_iterations <= 200:
+            raise ValueError(f"SceneConfig.ccd_iterations={self.ccd_iterations} is invalid: 1..200.")
         if not 1 <= self.solver_iterations <= 200:
             raise ValueError(
                 f"SceneConfig.solver_iterations={self.solver_iterations} is invalid: 1..200."

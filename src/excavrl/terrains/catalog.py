@@ -73,14 +73,14 @@ register(TerrainSpec(
     description="Angular crushed marble (random convex hulls), heavy, rough",
     model="particles",
     shape="hull",
-    size_range_m=(0.024, 0.034),  # coarse-grained x ~1.7 from 10-25 mm
-    aspect_range=(0.6, 0.9),
-    flatness_range=(0.5, 0.75),
+    size_range_m=(0.030, 0.040),  # coarse-grained x ~2 from 10-25 mm
+    aspect_range=(0.65, 0.9),
+    flatness_range=(0.55, 0.8),
     irregularity=0.3,
-    hull_points=16,  # many facets: compact, blocky chips
+    hull_points=14,  # many facets: compact, blocky chips
     density_kg_m3=2700.0,  # calcite
     friction=0.7,  # crushed stone 0.6-0.8
-    solref_timeconst_s=0.004,
+    solref_timeconst_s=0.008,  # hull piles: 4 ms blew up a still bed at 1 ms steps
     physical_size_range_m=(0.010, 0.025),
     sources="Density: calcite 2710 kg/m^3; friction: crushed limestone 0.6-0.8.",
 ))
@@ -110,7 +110,7 @@ register(TerrainSpec(
     flatness_range=(0.4, 0.8),
     density_kg_m3=550.0,  # beech/pine 450-700
     friction=0.4,  # planed wood on wood 0.3-0.5
-    solref_timeconst_s=0.004,
+    solref_timeconst_s=0.006,  # light blocks: 4 ms gave spurious spin-ups
     physical_size_range_m=(0.020, 0.050),
     sources="Wood density 450-700 kg/m^3; wood-on-wood friction 0.3-0.5 (USDA Wood Handbook).",
 ))
@@ -120,14 +120,14 @@ register(TerrainSpec(
     description="Large sharp irregular rock fragments (random convex hulls), wide size spread",
     model="particles",
     shape="hull",
-    size_range_m=(0.028, 0.060),
+    size_range_m=(0.035, 0.065),  # coarse-grained x ~1.2 from 20-60 mm: the largest
     aspect_range=(0.45, 0.9),
     flatness_range=(0.3, 0.65),
     irregularity=0.7,
     hull_points=9,  # few facets: sharp edges and corners
     density_kg_m3=2700.0,  # granite/limestone
     friction=0.75,
-    solref_timeconst_s=0.004,
+    solref_timeconst_s=0.008,  # hull piles: 4 ms blew up a still bed at 1 ms steps
     held_out=True,
     physical_size_range_m=(0.020, 0.060),
     sources="Density: granite 2650-2750 kg/m^3; friction: fractured rock 0.6-0.8.",
