@@ -7,16 +7,8 @@ import pytest
 from excavrl.envs import PenetrationEnv
 from excavrl.terrains import terrain_names
 
-KNOWN_UNSTABLE = {
-    # Open defect (issue 2): a settled hull bed can leave a rock overlapping a tray wall,
-    # which is ejected on the first steps. Strict: this test fails once it is fixed.
-    "fragmented_rocks": "settled hull bed leaves a rock inside the tray wall",
-}
 
-
-@pytest.mark.parametrize("terrain", [
-    pytest.param(t, marks=pytest.mark.xfail(strict=True, reason=KNOWN_UNSTABLE[t]))
-    if t in KNOWN_UNSTABLE else t for t in terrain_names()[:6]])
+@pytest.mark.parametrize("terrain", terrain_names()[:6])
 def test_terrain_runs_under_random_control_without_warnings(terrain):
     env = PenetrationEnv(terrain=terrain)
     obs, info = env.reset(seed=0, options={"bed": 0})

@@ -31,7 +31,7 @@ class VerticalDownward:
 class ScriptedRules:
     """The rule-based strategy of the scripted demonstrator (all values documented)."""
 
-    down_probability: float = 0.8  # chance of choosing a downward v_z in a normal step
+    down_probability: float = 0.85  # chance of choosing a downward v_z in a normal step
     back_off_force_N: float = 45.0  # above this F_z the demonstrator tends to back off
     back_off_probability: float = 0.6  # chance of an upward v_z when F_z is high
     sweep_segment_steps: tuple[int, int] = (3, 8)  # keep a sweep direction this many steps

@@ -79,7 +79,7 @@ register(TerrainSpec(
     irregularity=0.3,
     hull_points=14,  # many facets: compact, blocky chips
     density_kg_m3=2700.0,  # calcite
-    friction=0.7,  # crushed stone 0.6-0.8
+    friction=0.65,  # crushed stone 0.6-0.8
     solref_timeconst_s=0.008,  # hull piles: 4 ms blew up a still bed at 1 ms steps
     physical_size_range_m=(0.010, 0.025),
     sources="Density: calcite 2710 kg/m^3; friction: crushed limestone 0.6-0.8.",
