@@ -40,3 +40,20 @@ def test_render_writes_a_filmstrip(tmp_path):
                                  "--out", str(out)])
     assert result.exit_code == 0, result.output
     assert out.stat().st_size > 1000
+
+
+def test_check_sim_resumes_from_its_episode_log(tmp_path):
+    out = tmp_path / "check.json"
+    args = ["check-sim", "--terrain", "sand", "--episodes", "2", "--random-episodes", "0",
+            "--workers", "1", "--json", str(out)]
+    assert runner.invoke(app, args).exit_code == 0
+    log = tmp_path / "check.json.episodes.jsonl"
+    lines = log.read_text().splitlines()
+    assert len(lines) == 2 + 2 + 2  # vertical, scripted, fixed-sequence episodes
+    # Simulate a kill: drop two finished episodes and tear the last line.
+    log.write_text("\n".join(lines[:-2]) + "\n" + lines[-2][:20])
+    first = json.loads(out.read_text())["terrains"]["sand"]
+    assert runner.invoke(app, args).exit_code == 0
+    rows = [json.loads(line) for line in log.read_text().splitlines() if line.endswith("}")]
+    assert len({r["task_key"] for r in rows}) == 6
+    assert json.loads(out.read_text())["terrains"]["sand"] == first

@@ -8,6 +8,9 @@ fixed action sequence gives different outcomes on different beds.
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 
 from ..envs import PenetrationConfig
@@ -32,6 +35,7 @@ def _episode(task) -> dict:
     r = run_episode(env, make_policy("scripted" if fixed else policy), seed, actions=actions)
     out = r.to_dict()
     out["policy"] = policy
+    out["task_key"] = _task_key(task)
     out.pop("depth_trace_m")
     out["fixed"] = fixed
     return out
@@ -50,6 +54,43 @@ def prepare_beds(terrains, workers: int) -> None:
     tasks = [(t, s) for t in terrains if get_terrain(t).model == "particles" for s in range(pool)]
     if tasks:
         run_tasks(_bed, tasks, workers, "settling beds")
+
+
+def _task_key(task) -> str:
+    terrain, policy, seed, fixed = task
+    return f"{terrain}/{policy}/{seed}/{int(fixed)}"
+
+
+def _run_resumable(tasks: list, workers: int, json_path: str | None) -> list[dict]:
+    """Run the episodes, appending each finished one to `<json>.episodes.jsonl`.
+
+    A killed run loses only the episodes in flight: running the same command again
+    reads the log and runs only what is missing (a torn last line is ignored).
+    """
+    if not json_path:
+        return run_tasks(_episode, tasks, workers, "check-sim episodes")
+    log = Path(str(json_path) + ".episodes.jsonl")
+    done: dict[str, dict] = {}
+    if log.exists():
+        for line in log.read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            done[row["task_key"]] = row
+    todo = [t for t in tasks if _task_key(t) not in done]
+    log.parent.mkdir(parents=True, exist_ok=True)
+    torn = log.exists() and log.stat().st_size > 0 and not log.read_bytes().endswith(b"\n")
+    with log.open("a") as f:
+        if torn:
+            f.write("\n")  # a killed writer's half line stays on a line of its own
+
+        def record(row: dict) -> None:
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+        for row in run_tasks(_episode, todo, workers, "check-sim episodes", on_result=record):
+            done[row["task_key"]] = row
+    return [done[_task_key(t)] for t in tasks]
 
 
 def _stats(rows: list[dict]) -> dict:
@@ -73,9 +114,9 @@ def check_sim(terrains: list[str], episodes: int, random_episodes: int, workers:
         tasks += [(t, "vertical_downward", 1000 + s, False) for s in range(episodes)]
         tasks += [(t, "scripted", 2000 + s, False) for s in range(episodes)]
         tasks += [(t, "actions", 3000 + s, True) for s in range(min(episodes, 5))]
-    per = max(1, int(np.ceil(random_episodes / len(terrains))))
+    per = int(np.ceil(random_episodes / len(terrains)))
     tasks += [(t, "random", 4000 + s, False) for t in terrains for s in range(per)]
-    rows = run_tasks(_episode, tasks, workers, "check-sim episodes")
+    rows = _run_resumable(tasks, workers, json_path)
     report: dict = {"terrains": {}, "versions": versions(),
                     "config": {"episodes": episodes, "random_episodes": per * len(terrains),
                                "env": PenetrationConfig().to_dict()}}

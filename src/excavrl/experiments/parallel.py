@@ -42,8 +42,12 @@ def env_for(terrain: str):
     return _ENVS[terrain]
 
 
-def run_tasks(fn: Callable, tasks: Iterable, workers: int, description: str) -> list:
-    """Map `fn` over tasks (in a pool when workers > 1), showing a progress bar."""
+def run_tasks(fn: Callable, tasks: Iterable, workers: int, description: str,
+              on_result: Callable | None = None) -> list:
+    """Map `fn` over tasks (in a pool when workers > 1), showing a progress bar.
+
+    `on_result` sees each result as it arrives (in task order), e.g. to log it.
+    """
     tasks = list(tasks)
     results = []
     with progress_bar() as progress:
@@ -51,10 +55,14 @@ def run_tasks(fn: Callable, tasks: Iterable, workers: int, description: str) -> 
         if workers <= 1 or len(tasks) <= 1:
             for t in tasks:
                 results.append(fn(t))
+                if on_result is not None:
+                    on_result(results[-1])
                 progress.advance(bar)
         else:
             with mp.get_context("fork").Pool(workers) as pool:
                 for r in pool.imap(fn, tasks):
                     results.append(r)
+                    if on_result is not None:
+                        on_result(r)
                     progress.advance(bar)
     return results
