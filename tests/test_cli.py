@@ -56,4 +56,6 @@ def test_check_sim_resumes_from_its_episode_log(tmp_path):
     assert runner.invoke(app, args).exit_code == 0
     rows = [json.loads(line) for line in log.read_text().splitlines() if line.endswith("}")]
     assert len({r["task_key"] for r in rows}) == 6
-    assert json.loads(out.read_text())["terrains"]["sand"] == first
+    second = json.loads(out.read_text())["terrains"]["sand"]
+    first.pop("realtime_factor"), second.pop("realtime_factor")  # wall time differs
+    assert second == first  # the re-run episodes reproduce the lost ones exactly
