@@ -84,16 +84,12 @@ class PenetrationEnv(gym.Env):
         d, sc = self.scene.data, self.scene
         return d.qpos[sc.qpos].copy(), d.qvel[sc.dof].copy()
 
-    def _true_wrench(self, q, qd) -> np.ndarray:
+    def _true_wrench(self) -> np.ndarray:
+        """Generalized contact force on the bucket joints (+ the continuum's, for sand)."""
         w = self.scene.data.qfrc_constraint[self.scene.dof].copy()
         if self._rft is not None:
             w += self._rft_force
         return w
-
-    def _apply_rft(self, q, qd) -> None:
-        self._rft_force = self._rft.generalized_force(
-            q, qd, self._bed.surface_x_m, self._bed.surface_z_m, self._bed.rft_scale)
-        self.scene.data.qfrc_applied[self.scene.dof] = self._rft_force
 
     def _physics_tick(self, v_ref: np.ndarray, reanchor: np.ndarray | None = None) -> np.ndarray:
         """One 1 kHz controller tick: integrate the reference, step, estimate the wrench."""
@@ -107,12 +103,13 @@ class PenetrationEnv(gym.Env):
             rel = np.clip(rel, self._ws_low, self._ws_high)
             self._ref = self._origin + rel
         d.ctrl[:] = self._ref + self._kd_over_kp * v_ref
-        q, qd = self._joint_state()
         if self._rft is not None:
-            self._apply_rft(q, qd)
+            self._rft_force = self._rft.generalized_force(
+                d.qpos[sc.qpos], d.qvel[sc.dof], self._bed.surface_x_m,
+                self._bed.surface_z_m, self._bed.rft_scale)
+            d.qfrc_applied[sc.dof] = self._rft_force
         mujoco.mj_step(sc.model, d)
-        q, qd = self._joint_state()
-        return self.estimator.update(self._true_wrench(q, qd))
+        return self.estimator.update(self._true_wrench())
 
     def _teeth_z(self) -> float:
         return float(self.scene.data.site_xpos[self.scene.teeth_site][2])
@@ -240,7 +237,7 @@ class PenetrationEnv(gym.Env):
         for k in range(self.substeps):
             v_ref = velocity_fn(q - self._origin, w)
             w = self._physics_tick(v_ref, reacted)
-            q, _ = self._joint_state()
+            q = self.scene.data.qpos[self.scene.qpos]
             f = float(np.hypot(w[0], w[1]))
             if f > self.max_force:
                 self.max_force = f

@@ -208,8 +208,7 @@ def _settle_particles(spec: TerrainSpec, cfg: SceneConfig, seed: int,
     ], axis=1) + jitter
     pos[:, 1] = np.clip(pos[:, 1], -slab / 2 + 0.5 * cell, slab / 2 - 0.5 * cell) if ny > 1 else 0.0
     quat = _random_quats(rng, n)
-    settle_cfg = cfg
-    model = build_scene(settle_cfg, ImpedanceGains(), spec, shapes, pos, quat, slab,
+    model = build_scene(cfg, ImpedanceGains(), spec, shapes, pos, quat, slab,
                         with_bucket=False)
     model.opt.timestep = SETTLE_TIMESTEP_S
     data = mujoco.MjData(model)
@@ -221,14 +220,14 @@ def _settle_particles(spec: TerrainSpec, cfg: SceneConfig, seed: int,
     shapes, pos, quat = shapes.subset(keep), pos[keep], quat[keep]
     # The final settle runs at the episode's timestep: the stored bed is an equilibrium
     # of the physics the episodes use, not of the coarser settling step.
-    model = build_scene(settle_cfg, ImpedanceGains(), spec, shapes, pos, quat, slab,
+    model = build_scene(cfg, ImpedanceGains(), spec, shapes, pos, quat, slab,
                         with_bucket=False)
     data = mujoco.MjData(model)
     _settle(model, data, 0.5)
     pos, quat = _particle_states(model, data, len(shapes))
     keep = _inside_tray(pos, cfg, slab)
     shapes, pos, quat = shapes.subset(keep), pos[keep], quat[keep]
-    surface = _surface_profile(model, data, x_grid, keep)
+    surface = _surface_profile(model, data, x_grid)
     return Bed(spec.name, seed, slab, shapes, pos, quat, x_grid, surface, 0.0)
 
 
@@ -254,12 +253,14 @@ def _inside_tray(pos: np.ndarray, cfg: SceneConfig, slab: float) -> np.ndarray:
             & (pos[:, 2] > 0.0))
 
 
-def _surface_profile(model, data, x_grid, keep) -> np.ndarray:
-    """Highest particle surface along x (max over y of downward rays), metres."""
+def _surface_profile(model, data, x_grid) -> np.ndarray:
+    """Highest particle surface along x (max over three y of downward rays), metres.
+
+    The grid stays 5 mm inside the end walls and the rays near the centre line, so they
+    hit particles or, in a hole, the tray bottom (height 0).
+    """
     z = np.zeros_like(x_grid)
     geomid = np.zeros(1, np.int32)
-    # Rays hit particle geoms only (group filter: particles are in group 0 like the tray,
-    # so exclude tray hits by starting below the tray top and ignoring the bottom height).
     ys = np.linspace(-0.02, 0.02, 3)
     for k, x in enumerate(x_grid):
         best = 0.0

@@ -75,7 +75,7 @@ def _plate(body, name: str, a: np.ndarray, b: np.ndarray, half_width: float, t: 
     )
 
 
-def add_bucket(spec: mujoco.MjSpec, g: BucketGeometry, gains: ImpedanceGains) -> None:
+def add_bucket(spec: mujoco.MjSpec, g: BucketGeometry) -> None:
     """Add the bucket body, its three joints and the impedance actuators to `spec`."""
     pts = profile_points(g)
     body = spec.worldbody.add_body(name="bucket", pos=(0.0, 0.0, 0.0), gravcomp=1.0)
@@ -114,7 +114,6 @@ def add_bucket(spec: mujoco.MjSpec, g: BucketGeometry, gains: ImpedanceGains) ->
     body.add_geom(name="flange_visual", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
                   fromto=(0, 0, 0.0, 0, 0, 0.12), size=(0.012, 0, 0), contype=0,
                   conaffinity=0, group=1, density=0, rgba=(0.9, 0.9, 0.92, 1))
-    # Actuators are added after compile-time masses are known (see add_impedance).
 
 
 def add_impedance(spec: mujoco.MjSpec, gains: ImpedanceGains, bucket_mass_kg: float,

@@ -174,7 +174,7 @@ def build_scene(cfg: SceneConfig, gains: ImpedanceGains, terrain: TerrainSpec,
         add_continuum_visual(spec, terrain, surface[0], surface[1], slab_width_m)
     if not with_bucket:
         return spec.compile()
-    add_bucket(spec, cfg.bucket, gains)
+    add_bucket(spec, cfg.bucket)  # actuators follow once its mass is known
     add_camera(spec, 0.0 if active_center_x is None else active_center_x, cfg.fill_height_m)
     # Compile once to learn the bucket's mass, then add the impedance actuators.
     probe = spec.compile()

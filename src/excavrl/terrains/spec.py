@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Literal
 
 ModelKind = Literal["particles", "rft"]
@@ -54,7 +54,6 @@ class TerrainSpec:
     held_out: bool = False  # excluded from training by default (unseen terrain)
     sources: str = ""  # where the numbers come from
     spec_version: int = 1  # bump when the physics of this terrain changes (invalidates caches)
-    extra: dict = field(default_factory=dict, compare=False, hash=False)
 
     def __post_init__(self) -> None:
         if not self.name or not self.name.replace("_", "").isalnum() or self.name.lower() != self.name:
