@@ -1,0 +1,1 @@
+"""Demonstration data: episode records, Minari datasets, collection, import, extraction."""
