@@ -14,15 +14,15 @@ import time
 
 import numpy as np
 
-from .parallel import progress_bar
-from .provenance import versions, write_json_atomic
+from ..runtime.parallel import progress_bar
+from ..runtime.provenance import versions, write_json_atomic
 
 
 def _bench_one(terrain: str, episodes: int, queue) -> None:
     import mujoco
 
     from ..policies.baselines import make_policy
-    from .parallel import env_for
+    from ..runtime.parallel import env_for
 
     env = env_for(terrain)
     base = env.unwrapped

@@ -16,10 +16,10 @@ import numpy as np
 from ..envs import PenetrationConfig
 from ..policies.baselines import make_policy
 from ..policies.rollout import run_episode
+from ..runtime.parallel import env_for, run_tasks
+from ..runtime.provenance import versions, write_json_atomic
 from ..scene.beds import get_bed
 from ..terrains import get_terrain
-from .parallel import env_for, run_tasks
-from .provenance import versions, write_json_atomic
 
 FIXED_SEQUENCE_SEED = 12345  # the fixed action sequence of the distribution check
 

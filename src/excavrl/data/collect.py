@@ -1,0 +1,151 @@
+"""`excavrl collect`: demonstrations over worker processes, committed as they finish.
+
+Every episode is determined by its (terrain, source, seed): seeds are `base_seed + i`
+for scripted demonstrations and `base_seed + TELEOP_SEED_OFFSET + i` for simulated
+teleoperation, so the data do not depend on the worker count. A worker commits each
+finished episode to staging itself (atomic rename); a kill (even SIGKILL) loses only the
+episodes in flight, and the same command run again collects only the missing seeds.
+The Minari datasets are brought up to date from staging at the end (and by any later
+run): they never hold half an episode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..runtime.parallel import default_workers, env_for, run_tasks
+from ..terrains import TRAINING_TERRAINS, get_terrain
+from .recording import record_episode
+from .store import affected_dataset_ids, as_data_dir, commit_episode, staged_episodes, sync_dataset
+
+COLLECT_SOURCES = ("scripted", "teleop")
+TELEOP_SEED_OFFSET = 1_000_000
+PAPER_PRESET = {"scripted": 100, "teleop": 20}  # per training terrain (the paper's datasets)
+
+
+@dataclass(frozen=True)
+class CollectionRequest:
+    """One (terrain, source) dataset to bring to `episodes` episodes."""
+
+    terrain: str
+    source: str
+    episodes: int
+    base_seed: int = 0
+
+    def __post_init__(self) -> None:
+        get_terrain(self.terrain)
+        if self.source not in COLLECT_SOURCES:
+            raise ValueError(f"Unknown source {self.source!r}. Valid: {', '.join(COLLECT_SOURCES)}.")
+        if self.episodes < 0:
+            raise ValueError(f"episodes={self.episodes} must be >= 0.")
+        if self.base_seed < 0:
+            raise ValueError(f"seed={self.base_seed} must be >= 0.")
+
+    def seeds(self) -> list[int]:
+        offset = self.base_seed + (TELEOP_SEED_OFFSET if self.source == "teleop" else 0)
+        return [offset + i for i in range(self.episodes)]
+
+
+def make_source_policy(source: str):
+    from ..policies.baselines import make_policy
+    from ..policies.operator import SimulatedOperator
+
+    return SimulatedOperator() if source == "teleop" else make_policy("scripted")
+
+
+def _collect_one(task: tuple) -> dict:
+    terrain, source, seed, root = task
+    env = env_for(terrain)
+    ep = record_episode(env, make_source_policy(source), seed=seed, source=source)
+    commit_episode(ep, root)
+    return {"terrain": terrain, "source": source, "seed": seed, "steps": ep.length,
+            "return": ep.episode_return, "success": ep.success, "jammed": ep.jammed,
+            "sim_time_s": ep.length * 0.1}
+
+
+def paper_requests(base_seed: int = 0) -> list[CollectionRequest]:
+    return [CollectionRequest(t, s, n, base_seed) for t in TRAINING_TERRAINS for s, n in PAPER_PRESET.items()]
+
+
+def collect(requests: list[CollectionRequest], data_dir=None, workers: int | None = None) -> dict:
+    """Collect what is missing for every request, then sync the Minari datasets.
+
+    Returns {"collected": n_new, "datasets": [ids], "stats": per (terrain, source)}.
+    """
+    dd = as_data_dir(data_dir)
+    dd.check_writable()  # before any work: a read-only folder fails now, not after an hour
+    workers = default_workers() if workers is None else workers
+    if workers < 1:
+        raise ValueError(f"workers={workers} must be >= 1.")
+    tasks = []
+    for req in requests:
+        have = {ep.seed for ep in staged_episodes(dd, req.terrain, req.source)}
+        tasks += [(req.terrain, req.source, s, str(dd.root)) for s in req.seeds() if s not in have]
+    # Longest terrains first keeps both workers busy to the end.
+    tasks.sort(key=lambda t: get_terrain(t[0]).model == "rft")
+    results = run_tasks(_collect_one, tasks, workers, "collect") if tasks else []
+    ids: list[str] = []  # each affected dataset once: narrowest first, the training set last
+    for req in requests:
+        ids += [ds for ds in affected_dataset_ids(req.terrain, req.source) if ds not in ids]
+    ids.sort(key=lambda ds: ds.count("training"))
+    ids = [ds for ds in ids if sync_dataset(dd, ds) is not None]
+    stats = {}
+    for req in requests:
+        eps = [ep for ep in staged_episodes(dd, req.terrain, req.source) if ep.seed in set(req.seeds())]
+        stats[f"{req.terrain}/{req.source}"] = episode_stats(eps)
+    return {"collected": len(results), "datasets": ids, "stats": stats}
+
+
+def episode_stats(episodes) -> dict:
+    """Success and jam rates, returns and lengths of a list of episodes."""
+    if not episodes:
+        return {"episodes": 0}
+    ret = np.array([ep.episode_return for ep in episodes])
+    length = np.array([ep.length for ep in episodes])
+    return {"episodes": len(episodes), "transitions": int(length.sum()),
+            "success_rate": float(np.mean([ep.success for ep in episodes])),
+            "jam_rate": float(np.mean([ep.jammed for ep in episodes])),
+            "return_mean": float(ret.mean()), "return_std": float(ret.std()),
+            "length_mean": float(length.mean()), "length_std": float(length.std())}
+
+
+def _extraction_one(task: tuple) -> dict:
+    from .recording import replay_error
+
+    terrain, seed = task
+    env = env_for(terrain)
+    ep = record_episode(env, make_source_policy("teleop"), seed=seed, source="teleop")
+    err = replay_error(env, ep)
+    err.update(success=ep.success, jammed=ep.jammed)
+    return err
+
+
+def check_extraction(terrains: list[str], episodes: int, workers: int, base_seed: int = 0) -> dict:
+    """Record simulated-operator episodes, replay their extracted actions, measure the path error.
+
+    The error of an episode is the per-step x-z distance between the recorded and the
+    replayed wrist path (m), over their common length; pitch separately (rad).
+    """
+    seeds = [base_seed + TELEOP_SEED_OFFSET + i for i in range(episodes)]
+    tasks = [(t, s) for t in terrains for s in seeds]
+    rows = run_tasks(_extraction_one, tasks, workers, "extraction replay")
+    out = {"episodes": len(rows), "per_terrain": {}, "definition": check_extraction.__doc__.split("\n\n")[1]}
+
+    def stats(rs):
+        steps = np.concatenate([r["position_m"] for r in rs])
+        ep_max = np.array([r["max_position_m"] for r in rs])
+        return {"episodes": len(rs), "steps": int(len(steps)),
+                "step_position_error_median_m": float(np.median(steps)),
+                "step_position_error_p95_m": float(np.percentile(steps, 95)),
+                "episode_max_position_error_median_m": float(np.median(ep_max)),
+                "episode_max_position_error_p95_m": float(np.percentile(ep_max, 95)),
+                "pitch_error_p95_rad": float(np.percentile([r["max_pitch_rad"] for r in rs], 95)),
+                "replay_shorter_than_recording": int(sum(r["common_steps"] < r["recorded_steps"] + 1
+                                                         for r in rs))}
+
+    for t in terrains:
+        out["per_terrain"][t] = stats([r for r in rows if r["terrain"] == t])
+    out["all"] = stats(rows)
+    return out

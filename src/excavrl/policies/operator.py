@@ -1,0 +1,120 @@
+"""A simulated teleoperator: raw bucket velocities the way a skilled but imperfect human drives.
+
+The paper's 20 teleoperated demonstrations per terrain came from a person with a
+joystick. This model stands in for that person in batch collection. It sees what the
+person sees (the bucket pose and the contact force display, i.e. the observation) and
+acts at the agent rate with a reaction delay:
+
+push     descend at the operator's preferred speed, wiggling the bucket back and forth
+         in x (and, for some operators, in pitch) around where it entered;
+back off when the force it perceives (delayed by `reaction_steps`) exceeds its comfort
+         threshold: lift for a few steps, keep wiggling;
+retry    push again; after every back-off the operator becomes a little more careful
+         (slower push, earlier back-off), as people do after a scare.
+Per episode a skill in [0, 1] is drawn: skill scales the push speed, the comfort
+threshold and the wiggle, and lowers the velocity noise (hand tremor) and the delay.
+The velocities stay inside the ranges of Table 1 so that the primitives can express
+them after extraction (see excavrl.data.extraction).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..primitives import PARAMETER_HIGH
+
+
+@dataclass(frozen=True)
+class OperatorModel:
+    """Ranges the per-episode operator is drawn from (all documented, SI units)."""
+
+    skill_range: tuple[float, float] = (0.2, 1.0)  # 0 = novice, 1 = expert
+    push_speed_m_s: tuple[float, float] = (0.008, 0.026)  # descent speed, novice -> expert
+    comfort_force_N: tuple[float, float] = (30.0, 55.0)  # back off above this perceived |F|
+    back_off_steps: tuple[int, int] = (2, 5)  # how long one back-off lasts (agent steps)
+    back_off_speed_m_s: float = 0.015  # lift speed while backing off
+    wiggle_amplitude_m: tuple[float, float] = (0.008, 0.024)  # x excursion around entry
+    wiggle_speed_m_s: tuple[float, float] = (0.02, 0.07)  # sweep speed while wiggling
+    rotate_probability: float = 0.5  # share of operators who also wiggle the pitch
+    rotate_amplitude_rad: float = 0.12  # pitch excursion of those who do
+    rotate_speed_rad_s: float = 0.2
+    noise: tuple[float, float] = (0.35, 0.08)  # relative velocity tremor, novice -> expert
+    reaction_steps: tuple[int, int] = (3, 1)  # perception delay (agent steps), novice -> expert
+    caution_per_scare: float = 0.85  # push speed and comfort threshold factor per back-off
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.skill_range[0] <= self.skill_range[1] <= 1:
+            raise ValueError(f"OperatorModel.skill_range={self.skill_range} must lie in [0, 1].")
+        if not 0 < self.push_speed_m_s[0] <= self.push_speed_m_s[1] <= -PARAMETER_LOW_VZ:
+            raise ValueError(f"OperatorModel.push_speed_m_s={self.push_speed_m_s} must lie in "
+                             f"(0, {-PARAMETER_LOW_VZ}] m/s (Table 1 v_z).")
+        if self.wiggle_amplitude_m[1] > PARAMETER_HIGH[2]:
+            raise ValueError(f"OperatorModel.wiggle_amplitude_m={self.wiggle_amplitude_m} exceeds the "
+                             f"largest sweep limit {PARAMETER_HIGH[2]} m of Table 1.")
+
+
+PARAMETER_LOW_VZ = -0.03  # m/s, Table 1's fastest descent
+
+
+def _lerp(pair, s: float) -> float:
+    return float(pair[0] + (pair[1] - pair[0]) * s)
+
+
+class SimulatedOperator:
+    """Raw-velocity policy (v_x m/s, v_z m/s, w rad/s) with per-episode skill and noise."""
+
+    name = "teleop"
+    raw_velocity = True
+
+    def __init__(self, model: OperatorModel = OperatorModel()):
+        self.model = model
+        self.reset(np.random.default_rng(0))
+
+    def reset(self, rng: np.random.Generator) -> None:
+        m = self.model
+        self.rng = rng
+        self.skill = float(rng.uniform(*m.skill_range))
+        s = self.skill
+        self.push_speed = _lerp(m.push_speed_m_s, s) * rng.uniform(0.85, 1.15)
+        self.comfort = _lerp(m.comfort_force_N, s) * rng.uniform(0.9, 1.1)
+        self.wiggle_amp = _lerp(m.wiggle_amplitude_m, s)
+        self.wiggle_speed = _lerp(m.wiggle_speed_m_s, s)
+        self.rotates = bool(rng.random() < m.rotate_probability)
+        self.noise = _lerp(m.noise, s)
+        self.delay = int(round(_lerp(m.reaction_steps, s)))
+        self.sweep_dir = float(rng.choice([-1.0, 1.0]))
+        self.rot_dir = float(rng.choice([-1.0, 1.0]))
+        self.back_off_left = 0
+        self.seen: list[np.ndarray] = []
+        self.scares = 0
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        m, rng = self.model, self.rng
+        self.seen.append(np.asarray(obs, dtype=np.float64).copy())
+        perceived = self.seen[max(0, len(self.seen) - 1 - self.delay)]
+        x, pitch = float(obs[0]), float(obs[2])
+        force = float(np.hypot(perceived[6], perceived[7]))
+        if self.back_off_left == 0 and force > self.comfort:
+            self.back_off_left = int(rng.integers(*m.back_off_steps, endpoint=True))
+            self.scares += 1
+            self.push_speed *= m.caution_per_scare
+            self.comfort *= m.caution_per_scare ** 0.5
+        if self.back_off_left > 0:
+            self.back_off_left -= 1
+            v_z = m.back_off_speed_m_s
+        else:
+            v_z = -self.push_speed
+        # Wiggle: turn around at the operator's amplitude (it looks at the bucket, not delayed).
+        if self.sweep_dir * x >= self.wiggle_amp:
+            self.sweep_dir = -self.sweep_dir
+        v_x = self.sweep_dir * self.wiggle_speed
+        w = 0.0
+        if self.rotates:
+            if self.rot_dir * pitch >= m.rotate_amplitude_rad:
+                self.rot_dir = -self.rot_dir
+            w = self.rot_dir * m.rotate_speed_rad_s
+        v = np.array([v_x, v_z, w]) * (1.0 + self.noise * rng.standard_normal(3))
+        limits = np.array([PARAMETER_HIGH[0], PARAMETER_HIGH[6], PARAMETER_HIGH[3]])
+        return np.clip(v, -limits, limits)

@@ -1,0 +1,1 @@
+"""Plumbing every layer shares: worker pools with progress bars, provenance, atomic writes."""
