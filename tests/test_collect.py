@@ -1,0 +1,61 @@
+"""Collection: deterministic whatever the worker count, resumable after SIGKILL, Minari-loadable."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import minari
+import numpy as np
+import pytest
+
+from excavrl.data import store
+from excavrl.data.collect import CollectionRequest, collect
+
+
+def test_seeds_are_fixed_by_request_and_errors_name_the_field():
+    assert CollectionRequest("sand", "scripted", 3, 5).seeds() == [5, 6, 7]
+    assert CollectionRequest("sand", "teleop", 2).seeds() == [1_000_000, 1_000_001]
+    with pytest.raises(ValueError, match="Unknown source 'joystick'"):
+        CollectionRequest("sand", "joystick", 3)
+    with pytest.raises(ValueError, match="Unknown terrain"):
+        CollectionRequest("gravel", "scripted", 3)
+
+
+def test_same_data_with_one_or_two_workers(tmp_path):
+    reqs = [CollectionRequest("sand", "scripted", 2), CollectionRequest("sand", "teleop", 1)]
+    collect(reqs, tmp_path / "w1", workers=1)
+    collect(reqs, tmp_path / "w2", workers=2)
+    for src in ("scripted", "teleop"):
+        a = store.staged_episodes(tmp_path / "w1", "sand", src)
+        b = store.staged_episodes(tmp_path / "w2", "sand", src)
+        assert [e.seed for e in a] == [e.seed for e in b]
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x.observations, y.observations)
+            np.testing.assert_array_equal(x.actions, y.actions)
+
+
+def test_sigkill_mid_collection_then_resume(tmp_path):
+    data = tmp_path / "data"
+    cmd = [sys.executable, "-m", "excavrl.cli", "collect", "--terrain", "sand", "--source", "scripted",
+           "--episodes", "6", "--workers", "2", "--data-dir", str(data)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    staging = data / "staging" / "sand" / "scripted"
+    deadline = time.time() + 300
+    while time.time() < deadline and len(list(staging.glob("ep_*.npz"))) < 2:
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done_before = len(list(staging.glob("ep_*.npz")))
+    assert 2 <= done_before < 6, "the kill should land mid-way"
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
+    episodes = store.staged_episodes(data, "sand", "scripted")
+    assert sorted(e.seed for e in episodes) == list(range(6))
+    os.environ["MINARI_DATASETS_PATH"] = str(data / "minari")
+    try:
+        ds = minari.load_dataset("excavrl/sand/scripted-v0")
+        assert ds.total_episodes == 6
+        assert sum(len(e.actions) for e in ds.iterate_episodes()) == sum(e.length for e in episodes)
+    finally:
+        del os.environ["MINARI_DATASETS_PATH"]
