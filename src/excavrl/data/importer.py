@@ -81,16 +81,13 @@ def recompute_rewards(depth_m: np.ndarray, wrench: np.ndarray, jammed: np.ndarra
 
     Step t = 1..T reaches row t:  r_t = max(-w_1 (d_target - d_t)^2 - w_2 ||W_t||^2, -B)
     - B (H - t) [jammed_t], with B = config.step_cost_bound() and H = horizon_steps
-    (the jam term is clipped at zero past the horizon). As in `PenetrationEnv._advance`.
+    (the jam term is clipped at zero past the horizon): `PenetrationConfig.reward_terms`, as the env.
     """
     cfg = config or PenetrationConfig()
     depth = np.asarray(depth_m, dtype=np.float64)[1:]
-    w = np.asarray(wrench, dtype=np.float64)[1:]
-    jam = np.asarray(jammed, dtype=bool)[1:]
-    bound = cfg.step_cost_bound()
-    raw = -cfg.depth_weight * (cfg.target_depth_m - depth) ** 2 - cfg.force_weight * np.sum(w * w, axis=1)
-    t = np.arange(1, len(depth) + 1)
-    return np.maximum(raw, -bound) - np.where(jam, bound * np.maximum(cfg.horizon_steps - t, 0), 0.0)
+    terms = cfg.reward_terms(depth, np.asarray(wrench, dtype=np.float64)[1:], np.arange(1, len(depth) + 1),
+                             np.asarray(jammed, dtype=bool)[1:])
+    return sum(terms.values())
 
 
 # --------------------------------------------------------------------------- reading

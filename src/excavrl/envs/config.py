@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
+import numpy as np
+
 from ..control.reflex import ReflexConfig
 from ..control.wrench import WrenchSensorConfig
 from ..scene.bucket import ImpedanceGains
@@ -72,6 +74,24 @@ class PenetrationConfig:
         th = self.reflex.thresholds()
         depth_gap = self.target_depth_m - self.min_depth_for_bound_m
         return float(self.depth_weight * depth_gap**2 + self.force_weight * (th**2).sum())
+
+    def reward_terms(self, depth_m, wrench, step, jammed) -> dict:
+        """The reward's named terms for the step that reached `depth_m` and `wrench`.
+
+        r = -w_1 (d_target - d)^2 - w_2 ||W||^2, floored at -B (B = step_cost_bound()), and a
+        jam adds -B per remaining step of the horizon (`step` counts from 1). Works on
+        scalars and on arrays (rows = steps), so logs are scored exactly as the env scores.
+        """
+        depth = np.asarray(depth_m, dtype=np.float64)
+        w = np.asarray(wrench, dtype=np.float64)
+        bound = self.step_cost_bound()
+        r_depth = -self.depth_weight * (self.target_depth_m - depth) ** 2
+        r_force = -self.force_weight * np.sum(w * w, axis=-1)
+        raw = r_depth + r_force
+        r_floor = np.maximum(raw, -bound) - raw
+        remaining = np.maximum(self.horizon_steps - np.asarray(step), 0)
+        r_jam = np.where(np.asarray(jammed, dtype=bool), -bound * remaining, 0.0)
+        return {"reward_depth": r_depth, "reward_force": r_force, "reward_floor": r_floor, "reward_jam": r_jam}
 
     def to_dict(self) -> dict:
         return asdict(self)

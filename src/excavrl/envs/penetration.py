@@ -58,7 +58,6 @@ class PenetrationEnv(gym.Env):
         self.observation_space = gym.spaces.Box(-OBS_HIGH, OBS_HIGH, dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(8,), dtype=np.float32)
         self.substeps = config.substeps
-        self.cost_bound = config.step_cost_bound()
         self._beds: dict[int, Bed] = {}
         self._rft = RFTBucket(config.scene.bucket) if self.spec_terrain.model == "rft" else None
         pts = profile_points(config.scene.bucket)
@@ -250,18 +249,13 @@ class PenetrationEnv(gym.Env):
         self.t += 1
         cfg = self.config
         depth = self.surface_z - self._teeth_z()
-        r_depth = -cfg.depth_weight * (cfg.target_depth_m - depth) ** 2
-        r_force = -cfg.force_weight * float(np.dot(w, w))
-        raw = r_depth + r_force
-        r_floor = max(raw, -self.cost_bound) - raw
-        r_jam = -self.cost_bound * (cfg.horizon_steps - self.t) if jammed else 0.0
-        reward = raw + r_floor + r_jam
+        terms = {k: float(v) for k, v in cfg.reward_terms(depth, w, self.t, jammed).items()}
+        reward = sum(terms.values())
         success = (not jammed) and depth >= cfg.target_depth_m
         terminated = bool(jammed or success or unstable)
         truncated = bool(not terminated and self.t >= cfg.horizon_steps)
         info = self._info(jammed=jammed, success=success, unstable=unstable)
-        info.update(reward_depth=r_depth, reward_force=r_force, reward_floor=r_floor,
-                    reward_jam=r_jam, params=params)
+        info.update(**terms, params=params)
         return self._observation(), float(reward), terminated, truncated, info
 
     def _info(self, jammed: bool, success: bool, unstable: str | None) -> dict[str, Any]:
