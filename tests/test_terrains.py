@@ -63,3 +63,28 @@ def test_sampled_shapes_respect_the_size_range(name):
     lo, hi = spec.size_range_m
     assert longest.min() >= 0.69 * lo and longest.max() <= hi * 1.0001
     assert np.all(shapes.volume() > 0)
+
+
+def test_particle_top_matches_the_rotated_geometry():
+    import mujoco
+
+    rng = np.random.default_rng(3)
+    for name in ("pea_pebbles", "red_mulch", "fragmented_rocks"):
+        shapes = sample_shapes(get_terrain(name), 20, rng)
+        quat = rng.normal(size=(20, 4))
+        quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+        pos = rng.uniform(0, 0.05, size=(20, 3))
+        top = shapes.top_z(pos, quat)
+        for i in range(20):
+            rot = np.zeros(9)
+            mujoco.mju_quat2Mat(rot, quat[i])
+            rz = rot.reshape(3, 3)[2]
+            if shapes.shape == "hull":
+                expect = (shapes.hull_vertices[i] @ rz).max()
+            elif shapes.shape == "box":
+                corners = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T * shapes.size[i]
+                expect = (corners @ rz).max()
+            else:
+                r, h = shapes.size[i, :2]
+                expect = r + h * abs(rz[2])
+            assert top[i] == pytest.approx(pos[i, 2] + expect, abs=1e-12)

@@ -153,8 +153,8 @@ def build_scene(cfg: SceneConfig, gains: ImpedanceGains, terrain: TerrainSpec,
                 surface: tuple[np.ndarray, np.ndarray] | None = None) -> Scene | mujoco.MjModel:
     """Compile tray + particles (+ bucket) into a model ready to step.
 
-    Particles farther than `cfg.active_half_length_m` from `active_center_x`, or in the
-    bottom layer, are frozen (static); None keeps every particle dynamic (settling).
+    Particles farther than `cfg.active_half_length_m` from `active_center_x`, or lying
+    entirely below `cfg.frozen_below_m`, are frozen (static); None keeps every particle dynamic (settling).
     Without the bucket (settling) the bare compiled model is returned.
     """
     spec = mujoco.MjSpec()
@@ -167,7 +167,7 @@ def build_scene(cfg: SceneConfig, gains: ImpedanceGains, terrain: TerrainSpec,
             dynamic = np.ones(len(shapes), bool)
         else:
             dynamic = (np.abs(pos[:, 0] - active_center_x) < cfg.active_half_length_m) & (
-                pos[:, 2] > cfg.frozen_bottom_m)
+                shapes.top_z(pos, quat) > cfg.frozen_below_m)
         n_dyn = int(dynamic.sum())
         add_particles(spec, terrain, shapes, pos, quat, dynamic)
     if surface is not None and (shapes is None or not len(shapes)):

@@ -58,16 +58,21 @@ class SceneConfig:
     timestep_s: float = 0.001  # physics = controller period: the 1 kHz impedance loop
     solver_iterations: int = 15  # CG iterations: 10 let a still hull pile blow up, 15 held it
     ccd_iterations: int = 8  # convex-collision iterations (MuJoCo default 35): -15% step time
-    # Particles farther than this from the wrist (x) at reset, or in the bottom layer,
-    # are frozen into static geometry: the bucket cannot reach them within an episode,
-    # and frozen particles cost no solver time.
+    # Particles farther than this from the centre of the bucket's reach (x) at reset, or
+    # lying entirely (their highest point) below `frozen_below_m`, are frozen into static
+    # geometry: the bucket cannot touch them within an episode (its teeth stop at the
+    # target depth, 0.02 m above the bottom of a 0.07 m fill), and frozen particles cost
+    # no solver time. Neither changes the settled bed (see EPISODE_ONLY_FIELDS).
     active_half_length_m: float = 0.10
-    frozen_bottom_m: float = 0.015
+    frozen_below_m: float = 0.015
 
     def __post_init__(self) -> None:
         _positive("SceneConfig", tray_length_m=self.tray_length_m, side_gap_m=self.side_gap_m,
                   fill_height_m=self.fill_height_m, timestep_s=self.timestep_s,
                   active_half_length_m=self.active_half_length_m)
+        if not 0.0 <= self.frozen_below_m < self.fill_height_m:
+            raise ValueError(f"SceneConfig.frozen_below_m={self.frozen_below_m} is invalid: expected "
+                             f"0 <= frozen_below_m < fill_height_m ({self.fill_height_m} m).")
         if self.fill_height_m < 0.06:
             raise ValueError(
                 f"SceneConfig.fill_height_m={self.fill_height_m} is too shallow: the target "
@@ -95,3 +100,10 @@ class SceneConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def bed_dict(self) -> dict:
+        """The fields that shape a settled bed (its cache key): all but EPISODE_ONLY_FIELDS."""
+        return {k: v for k, v in asdict(self).items() if k not in EPISODE_ONLY_FIELDS}
+
+
+EPISODE_ONLY_FIELDS = ("active_half_length_m", "frozen_below_m")  # applied when an episode's scene is built

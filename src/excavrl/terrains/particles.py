@@ -46,6 +46,21 @@ class ParticleShapes:
             return 8.0 * np.prod(self.size, axis=1)
         return 0.6 * 4.0 / 3.0 * np.pi * np.prod(self.size, axis=1)
 
+    def top_z(self, pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
+        """Height of each particle's highest point (m), posed at `pos` with MuJoCo quaternions `quat`."""
+        q = np.asarray(quat, dtype=np.float64)
+        q = q / np.linalg.norm(q, axis=1, keepdims=True)
+        w, x, y, z = q.T
+        # Third row of the rotation matrix: the world-z component of each local axis.
+        rz = np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=1)
+        if self.shape == "capsule":
+            extent = self.size[:, 0] + self.size[:, 1] * np.abs(rz[:, 2])  # axis along local z
+        elif self.shape == "box":
+            extent = np.abs(rz * self.size).sum(axis=1)
+        else:
+            extent = np.einsum("npk,nk->np", self.hull_vertices, rz).max(axis=1)
+        return np.asarray(pos)[:, 2] + extent
+
     def subset(self, keep: np.ndarray) -> ParticleShapes:
         hv = None if self.hull_vertices is None else self.hull_vertices[keep]
         return ParticleShapes(self.shape, self.size[keep], hv)
