@@ -38,7 +38,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from torch import nn
-from torch.nn.utils.rnn import pack_padded_sequence
 
 from ..data.episodes import ACT_DIM, OBS_DIM, OBS_NAMES, SOURCES, Episode
 from .configs import to_json, validate
@@ -182,10 +181,13 @@ class DemoVAE(nn.Module):
         self.decoder = MLP(cfg.z_demo_dim + OBS_DIM + ACT_DIM, cfg.decoder_hidden, OBS_DIM, generator)
 
     def posterior(self, c: torch.Tensor, lengths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """c: (N, T, 9) padded normalised demos, lengths (N,) -> mu, logvar (N, z)."""
-        packed = pack_padded_sequence(c, lengths.cpu(), batch_first=True, enforce_sorted=False)
-        _, (h, _) = self.lstm(packed)
-        return _split(self.head(h[-1]))
+        """c: (N, Tmax+1, 9) padded normalised demos of T = `lengths` steps -> mu, logvar (N, z).
+
+        The head reads the LSTM output at each demo's last context c_T (unidirectional,
+        so the padding after it does not change it).
+        """
+        out, _ = self.lstm(c)
+        return _split(self.head(out[torch.arange(len(lengths)), lengths]))
 
     def decode(self, z: torch.Tensor, c: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         return self.decoder(torch.cat([z, c, a], dim=-1))
@@ -294,7 +296,8 @@ def demo_vae_loss(vae: DemoVAE, demos: PaddedEpisodes, sets: ContextSets, kl_wei
     used = torch.unique(torch.cat([sets.members[sets.mask > 0], sets.targets]))
     where = torch.zeros(len(demos.lengths), dtype=torch.long)
     where[used] = torch.arange(len(used))
-    mu_d, logvar_d = vae.posterior(demos.contexts[used], demos.lengths[used])
+    encoded = demos.select(used)
+    mu_d, logvar_d = vae.posterior(encoded.contexts, encoded.lengths)
     mu, logvar = product_of_gaussians(mu_d[where[sets.members]], logvar_d[where[sets.members]], sets.mask)
     z = mu + torch.randn(mu.shape, generator=generator) * torch.exp(0.5 * logvar)
     target = demos.select(sets.targets)

@@ -1,0 +1,95 @@
+"""Evaluation protocol: fixed trial seeds shared by every method, per-trial metrics, cell statistics.
+
+A *policy spec* names what to run, so worker processes can build it themselves:
+    {"kind": "baseline", "name": "vertical_downward" | "scripted"}
+    {"kind": "checkpoint", "path": <checkpoint dir>, "z_demo": [floats] | None}
+Trial i of a terrain always uses seed EVAL_SEED_OFFSET + i (the same bed and first
+contact point for every method): comparisons between methods are paired.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from ..policies.rollout import run_episode
+from ..runtime.parallel import env_for, run_tasks
+
+EVAL_SEED_OFFSET = 5_000_000  # disjoint from collection (0.., 1_000_000.., 2_000_000..)
+_POLICIES: dict[str, object] = {}
+
+
+def eval_seeds(trials: int, offset: int = 0) -> list[int]:
+    return [EVAL_SEED_OFFSET + offset + i for i in range(trials)]
+
+
+def build_policy(spec: dict):
+    """The policy a spec names (cached per process: checkpoints load once per worker)."""
+    key = json.dumps(spec, sort_keys=True)
+    if key not in _POLICIES:
+        if spec["kind"] == "baseline":
+            from ..policies.baselines import make_policy
+
+            _POLICIES[key] = make_policy(spec["name"])
+        elif spec["kind"] == "checkpoint":
+            from ..learning import load_policy
+
+            z = None if spec.get("z_demo") is None else np.asarray(spec["z_demo"], np.float32)
+            _POLICIES[key] = load_policy(spec["path"], z_demo=z)
+        else:
+            raise ValueError(f"Unknown policy spec kind {spec['kind']!r}: expected baseline or checkpoint.")
+    return _POLICIES[key]
+
+
+def trial_metrics(result, agent_dt_s: float) -> dict:
+    """What a table cell needs from one trial (SI units)."""
+    return {"seed": result.seed, "return": result.episode_return, "success": result.success,
+            "jammed": result.jammed, "steps": result.steps, "duration_s": result.steps * agent_dt_s,
+            "mean_contact_force_N": result.mean_contact_force_N,
+            "max_contact_force_N": result.max_contact_force_N, "unstable": result.unstable}
+
+
+def _trial(task: tuple) -> dict:
+    terrain, spec, seed = task
+    import torch
+
+    torch.set_num_threads(1)  # one worker per core: torch must not oversubscribe
+    env = env_for(terrain)
+    r = run_episode(env, build_policy(spec), seed)
+    return {"terrain": terrain, **trial_metrics(r, 1.0 / env.unwrapped.config.agent_rate_hz)}
+
+
+def evaluate(terrain: str, spec: dict, seeds: list[int], workers: int, description: str = "evaluate") -> list[dict]:
+    """Run one trial per seed; returns the per-trial metrics in seed order."""
+    return run_tasks(_trial, [(terrain, spec, s) for s in seeds], workers, description)
+
+
+def cell_stats(trials: list[dict]) -> dict:
+    """Mean +- std over trials as the paper reports, plus rates and every trial's max force."""
+    if not trials:
+        return {"n": 0}
+    ret = np.array([t["return"] for t in trials])
+    return {
+        "n": len(trials),
+        "return_mean": float(ret.mean()), "return_std": float(ret.std()),
+        "jam_rate": float(np.mean([t["jammed"] for t in trials])),
+        "success_rate": float(np.mean([t["success"] for t in trials])),
+        "duration_s_mean": float(np.mean([t["duration_s"] for t in trials])),
+        "duration_s_std": float(np.std([t["duration_s"] for t in trials])),
+        "mean_contact_force_N": float(np.mean([t["mean_contact_force_N"] for t in trials])),
+        "mean_contact_force_N_std": float(np.std([t["mean_contact_force_N"] for t in trials])),
+        "max_contact_force_N": [float(t["max_contact_force_N"]) for t in trials],
+    }
+
+
+def episode_trials(episodes, agent_dt_s: float = 0.1) -> list[dict]:
+    """Dataset episodes (demonstrations) as trials, so demos fill table cells like policies."""
+    out = []
+    for ep in episodes:
+        w = ep.infos["wrench"][1:]
+        out.append({"seed": ep.seed, "return": ep.episode_return, "success": ep.success, "jammed": ep.jammed,
+                    "steps": ep.length, "duration_s": ep.length * agent_dt_s,
+                    "mean_contact_force_N": float(np.mean(np.hypot(w[:, 0], w[:, 1]))),
+                    "max_contact_force_N": float(ep.infos["max_contact_force_N"][-1]), "unstable": False})
+    return out

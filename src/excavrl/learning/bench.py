@@ -1,0 +1,316 @@
+"""`bench_train`: IQL gradient updates per second on this machine, and how much of it they use.
+
+Variants (batch 256, s of 22 channels, 8 actions, 2 x 256 networks, batches sampled
+from a 45k-transition buffer as in training):
+
+* `eager`: the reference's update written out plainly (`ReferenceIQL`): two separate
+  critic MLPs and two target MLPs, the target Q evaluated again for the actor, V
+  evaluated separately on s and s', one backward per network, the default (for-loop)
+  Adam, a Python-loop Polyak update.
+* `eager_foreach_adam`, `eager_fused_adam`: the same with torch.optim.Adam(foreach=True)
+  or (fused=True).
+* `agent_*`: `IQLAgent.update`, the same math with the twin critic fused into one
+  stacked module (one matmul per layer for both Qs), the target Q computed once, V on
+  [s; s'] in one forward, actor and critic in one backward, with each Adam
+  implementation; `agent_fused_adam` is what training uses.
+* `agent_compiled`: `IQLAgent.update` under torch.compile (its compile time reported).
+* `stacked_<E>`: E independent agents (seeds) in one update, every network of every
+  agent stacked into batched matmuls; `updates_per_s` counts agent-updates (E per step).
+
+Achieved GFLOP/s counts the forward and backward matmuls analytically (2 B in out per
+dense layer forward, the same for the weight gradient and again for the input gradient
+of every layer but the first); the machine's peak is a large float32 matmul timed in
+the same run with the same thread count. Each variant is timed in several short
+windows interleaved with the others; the best window is reported (the least disturbed
+by other processes) with the median beside it.
+"""
+
+from __future__ import annotations
+
+import copy
+import statistics
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from .iql import (
+    Batch,
+    IQLAgent,
+    IQLConfig,
+    LRSchedule,
+    actor_loss,
+    advantage_weights,
+    critic_loss,
+    make_adam,
+    polyak_update_,
+    q_backup,
+    value_loss,
+)
+from .networks import LOG_STD_MAX, LOG_STD_MIN, StackedMLP
+from .normalization import Normalizer
+from .transitions import ReplayBuffer, Transitions
+
+OBS_DIM, ACT_DIM, BATCH = 22, 8, 256
+
+
+class ReferenceIQL:
+    """The reference's update order and structure, transliterated without optimisation.
+
+    Built from an `IQLAgent` (same initial weights), so tests can check that the agent's
+    faster update computes the same thing.
+    """
+
+    def __init__(self, agent: IQLAgent, adam: str = "for-loop"):
+        self.cfg = cfg = agent.cfg
+        self.actor = copy.deepcopy(agent.actor)
+        self.value = copy.deepcopy(agent.value)
+        self.q = nn.ModuleList([agent.critic.net.member(i) for i in range(2)])
+        self.q_target = nn.ModuleList([agent.target_critic.net.member(i) for i in range(2)]).requires_grad_(False)
+        self.actor_opt = make_adam(self.actor.parameters(), cfg.actor_lr, adam)
+        self.value_opt = make_adam(self.value.parameters(), cfg.value_lr, adam)
+        self.critic_opt = make_adam(self.q.parameters(), cfg.critic_lr, adam)
+        self.schedule = LRSchedule(cfg.actor_schedule, cfg.actor_lr, cfg.steps)
+        self.step = 0
+
+    def _q(self, nets: nn.ModuleList, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        sa = torch.cat([obs, act], -1)
+        return nets[0](sa).squeeze(-1), nets[1](sa).squeeze(-1)
+
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        # update_v
+        with torch.no_grad():
+            q1, q2 = self._q(self.q_target, batch.obs, batch.act)
+        loss_v = value_loss(self.value(batch.obs), torch.minimum(q1, q2), cfg.expectile)
+        self.value_opt.zero_grad()
+        loss_v.backward()
+        self.value_opt.step()
+        # awr_update_actor
+        with torch.no_grad():
+            v = self.value(batch.obs)
+            q1, q2 = self._q(self.q_target, batch.obs, batch.act)
+            w = advantage_weights(torch.minimum(q1, q2), v, cfg.beta, cfg.adv_weight_clip)
+        for g in self.actor_opt.param_groups:
+            g["lr"] = self.schedule.lr(self.step)
+        loss_pi = actor_loss(self.actor.log_prob(batch.obs, batch.act), w)
+        self.actor_opt.zero_grad()
+        loss_pi.backward()
+        self.actor_opt.step()
+        # update_q
+        with torch.no_grad():
+            y = q_backup(batch.rew, batch.mask, self.value(batch.next_obs), cfg.discount)
+        q1, q2 = self._q(self.q, batch.obs, batch.act)
+        loss_q = ((q1 - y) ** 2 + (q2 - y) ** 2).mean()
+        self.critic_opt.zero_grad()
+        loss_q.backward()
+        self.critic_opt.step()
+        # target_update: p * tau + tp * (1 - tau)
+        with torch.no_grad():
+            for p, tp in zip(self.q.parameters(), self.q_target.parameters(), strict=True):
+                tp.copy_(p * cfg.polyak + tp * (1 - cfg.polyak))
+        self.step += 1
+        return {"value_loss": loss_v.detach(), "actor_loss": loss_pi.detach(), "critic_loss": loss_q.detach()}
+
+
+class StackedIQL:
+    """E independent IQL agents whose networks are stacked: one batched matmul per layer for all.
+
+    Member e sees its own batch; the losses are summed over members, so each member's
+    gradient (and Adam update) is its own.
+    """
+
+    def __init__(self, members: int, obs_dim: int, act_dim: int, cfg: IQLConfig, seed: int = 0):
+        g = torch.Generator().manual_seed(seed)
+        self.e, self.cfg = members, cfg
+        self.actor = StackedMLP(members, obs_dim, cfg.hidden, act_dim, g)
+        self.log_std = nn.Parameter(torch.zeros(members, 1, act_dim))
+        self.value = StackedMLP(members, obs_dim, cfg.hidden, 1, g)
+        self.critic = StackedMLP(2 * members, obs_dim + act_dim, cfg.hidden, 1, g)
+        self.target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.actor_opt = make_adam([*self.actor.parameters(), self.log_std], cfg.actor_lr, cfg.adam)
+        self.value_opt = make_adam(self.value.parameters(), cfg.value_lr, cfg.adam)
+        self.critic_opt = make_adam(self.critic.parameters(), cfg.critic_lr, cfg.adam)
+        self._cp, self._tp = list(self.critic.parameters()), list(self.target.parameters())
+
+    def member_agent(self, i: int, obs_names, act_names, obs_norm: Normalizer) -> IQLAgent:
+        """Member i as an `IQLAgent` (copied weights; fresh optimisers)."""
+        agent = IQLAgent(obs_names, act_names, self.cfg, obs_norm)
+        with torch.no_grad():
+            agent.actor.net.load_state_dict(self.actor.member(i).state_dict())
+            agent.actor.log_std.copy_(self.log_std[i, 0])
+            agent.value.net.load_state_dict(self.value.member(i).state_dict())
+            for twin, stacked in ((agent.critic.net, self.critic), (agent.target_critic.net, self.target)):
+                for w, b, sw, sb in zip(twin.weights, twin.biases, stacked.weights, stacked.biases, strict=True):
+                    w.copy_(sw[2 * i: 2 * i + 2])
+                    b.copy_(sb[2 * i: 2 * i + 2])
+        return agent
+
+    def _q(self, net: StackedMLP, sa: torch.Tensor) -> torch.Tensor:
+        """Member e's twin Qs are stacked members 2e and 2e + 1: (E, B, in) -> (E, 2, B)."""
+        e, b = sa.shape[0], sa.shape[1]
+        x = sa.unsqueeze(1).expand(e, 2, b, sa.shape[2]).reshape(2 * e, b, sa.shape[2])
+        return net(x).view(e, 2, b)
+
+    def update(self, obs, act, rew, mask, next_obs) -> dict[str, torch.Tensor]:
+        cfg, n = self.cfg, obs.shape[1]
+        sa = torch.cat([obs, act], -1)
+        with torch.no_grad():
+            q_t = self._q(self.target, sa).min(-2).values
+        loss_v = value_loss(self.value(obs).squeeze(-1), q_t, cfg.expectile).sum()
+        self.value_opt.zero_grad()
+        loss_v.backward()
+        self.value_opt.step()
+        with torch.no_grad():
+            v = self.value(torch.cat([obs, next_obs], 1)).squeeze(-1)
+            w = advantage_weights(q_t, v[:, :n], cfg.beta, cfg.adv_weight_clip)
+            y = q_backup(rew, mask, v[:, n:], cfg.discount)
+        log_std = self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        z = (act - torch.tanh(self.actor(obs))) * torch.exp(-log_std)
+        log_prob = (-0.5 * z.square() - log_std).sum(-1) - 0.5 * np.log(2 * np.pi) * act.shape[-1]
+        loss = actor_loss(log_prob, w).sum() + critic_loss(self._q(self.critic, sa), y).sum()
+        self.actor_opt.zero_grad()
+        self.critic_opt.zero_grad()
+        loss.backward()
+        self.actor_opt.step()
+        self.critic_opt.step()
+        polyak_update_(self._tp, self._cp, cfg.polyak)
+        return {"loss": loss.detach()}
+
+
+# --- FLOPs ----------------------------------------------------------------------------------
+
+def mlp_matmul_flops(dims: list[int], rows: int, backward: bool) -> int:
+    """Matmul FLOPs of one MLP pass over `rows` inputs (and its backward, without the first input grad)."""
+    flops = 0
+    for i, (d_in, d_out) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
+        f = 2 * rows * d_in * d_out
+        flops += f
+        if backward:
+            flops += f + (f if i > 0 else 0)
+    return flops
+
+
+def update_flops(variant: str, hidden=(256, 256), b: int = BATCH, o: int = OBS_DIM, a: int = ACT_DIM) -> int:
+    v, pi, q = [o, *hidden, 1], [o, *hidden, a], [o + a, *hidden, 1]
+    f = 2 * mlp_matmul_flops(q, b, False)  # target Qs for V
+    f += mlp_matmul_flops(v, b, True)  # V
+    f += mlp_matmul_flops(pi, b, True)  # actor
+    f += 2 * mlp_matmul_flops(q, b, True)  # Qs
+    f += mlp_matmul_flops(v, 2 * b, False)  # V(s) for the advantages, V(s') for the backup
+    if variant.startswith("eager"):
+        f += 2 * mlp_matmul_flops(q, b, False)  # the target Qs evaluated again for the actor
+    return f
+
+
+def matmul_peak_gflops(n: int = 2048, reps: int = 3) -> float:
+    """Best-of-`reps` float32 GFLOP/s of an n x n matmul with the current thread count."""
+    x, y = torch.randn(n, n), torch.randn(n, n)
+    x @ y
+    best = 0.0
+    for _ in range(reps):
+        t = time.perf_counter()
+        x @ y
+        best = max(best, 2 * n**3 / (time.perf_counter() - t) / 1e9)
+    return best
+
+
+# --- the benchmark ----------------------------------------------------------------------------
+
+def _buffer(seed: int, n: int = 45_000) -> ReplayBuffer:
+    rng = np.random.default_rng(seed)
+    obs = rng.standard_normal((n + 1, OBS_DIM)).astype(np.float32)
+    t = Transitions(obs=obs[:-1], act=rng.uniform(-1, 1, (n, ACT_DIM)).astype(np.float32),
+                    rew=rng.standard_normal(n).astype(np.float32),
+                    terminal=(rng.random(n) < 0.01).astype(np.float32), next_obs=obs[1:])
+    return ReplayBuffer(t, Normalizer.identity([f"s{i}" for i in range(OBS_DIM)]), 1.0, seed=seed)
+
+
+def _agent(adam: str, seed: int = 0) -> IQLAgent:
+    names = [f"s{i}" for i in range(OBS_DIM)]
+    cfg = IQLConfig(adam=adam, seed=seed, steps=1_000_000)
+    return IQLAgent(names, [f"a{i}" for i in range(ACT_DIM)], cfg, Normalizer.identity(names))
+
+
+def _time(step: Callable[[], None], updates: int) -> float:
+    t = time.perf_counter()
+    for _ in range(updates):
+        step()
+    return updates / (time.perf_counter() - t)
+
+
+def bench_train(threads: int = 2, updates: int = 200, repeats: int = 5, stacked: tuple[int, ...] = (4,),
+                compile: bool = True, seed: int = 0) -> dict:
+    """Measure every variant; returns a dict (prints nothing). Restores the thread count after.
+
+    `updates` per timing window, `repeats` windows per variant (interleaved), E in
+    `stacked` for the several-agents-per-update variant, `compile` adds torch.compile
+    (20-60 s of compilation on 2 cores).
+    """
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        buffer = _buffer(seed)
+        steps: dict[str, Callable[[], None]] = {}
+        compile_s = None
+        for name, adam in (("eager", "for-loop"), ("eager_foreach_adam", "foreach"), ("eager_fused_adam", "fused")):
+            ref = ReferenceIQL(_agent("fused", seed), adam=adam)
+            steps[name] = lambda ref=ref: ref.update(buffer.sample(BATCH))
+        for name, adam in (("agent_for_loop_adam", "for-loop"), ("agent_foreach_adam", "foreach"),
+                           ("agent_fused_adam", "fused")):
+            agent = _agent(adam, seed)
+            steps[name] = lambda agent=agent: agent.update(buffer.sample(BATCH))
+        if compile:
+            agent = _agent("fused", seed)
+            update = torch.compile(agent.update)
+            t = time.perf_counter()
+            for _ in range(3):
+                update(buffer.sample(BATCH))
+            compile_s = time.perf_counter() - t
+            steps["agent_compiled"] = lambda: update(buffer.sample(BATCH))
+        for e in stacked:
+            ens = StackedIQL(e, OBS_DIM, ACT_DIM, IQLConfig(seed=seed))
+
+            def stacked_step(ens=ens, e=e) -> None:
+                idx = torch.randint(len(buffer), (e * BATCH,), generator=buffer.generator)
+                rows = buffer.data.index_select(0, idx).view(e, BATCH, -1)
+                b = buffer.split(rows.view(e * BATCH, -1))
+                ens.update(*(x.reshape(e, BATCH, *x.shape[1:]) for x in b))
+
+            steps[f"stacked_{e}"] = stacked_step
+        for step in steps.values():  # warm-up: allocator, first-call paths
+            for _ in range(10):
+                step()
+        rates: dict[str, list[float]] = {name: [] for name in steps}
+        peaks = []
+        for _ in range(repeats):
+            peaks.append(matmul_peak_gflops())
+            for name, step in steps.items():
+                e = int(name.split("_")[1]) if name.startswith("stacked_") else 1
+                rates[name].append(e * _time(step, max(20, updates // e)))
+        peak = max(peaks)
+        variants = {}
+        for name, r in rates.items():
+            e = int(name.split("_")[1]) if name.startswith("stacked_") else 1
+            flops = update_flops(name)
+            best = max(r)
+            variants[name] = {
+                "updates_per_s": best, "updates_per_s_median": statistics.median(r),
+                "gflop_per_update": flops / 1e9, "gflops": best * flops / 1e9,
+                "fraction_of_peak": best * flops / 1e9 / peak, "agents_per_update": e,
+            }
+        if compile_s is not None:
+            variants["agent_compiled"]["compile_s"] = compile_s
+        fastest_single = max((n for n in variants if not n.startswith("stacked_")),
+                             key=lambda n: variants[n]["updates_per_s"])
+        return {
+            "threads": threads, "batch_size": BATCH, "obs_dim": OBS_DIM, "act_dim": ACT_DIM, "hidden": [256, 256],
+            "updates_per_window": updates, "windows": repeats,
+            "matmul_peak_gflops": peak, "matmul_peak_gflops_median": statistics.median(peaks),
+            "variants": variants, "fastest_single_agent": fastest_single, "training_uses": "agent_fused_adam",
+            "torch": torch.__version__,
+        }
+    finally:
+        torch.set_num_threads(previous_threads)
