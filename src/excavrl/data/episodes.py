@@ -12,13 +12,14 @@ renames), so a killed collection never leaves a half-written episode.
 
 from __future__ import annotations
 
+import io
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from ..runtime.provenance import write_atomic
 
 OBS_DIM = 9
 ACT_DIM = 8
@@ -111,8 +112,6 @@ def validate(ep: Episode, where: str = "episode") -> None:
 
 def save_npz(ep: Episode, path: str | Path) -> Path:
     """Write the episode atomically (temporary name, fsync, rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {
         "observations": ep.observations, "actions": ep.actions, "rewards": ep.rewards,
         "terminations": ep.terminations, "truncations": ep.truncations,
@@ -121,17 +120,9 @@ def save_npz(ep: Episode, path: str | Path) -> Path:
     header = {"format_version": EPISODE_FORMAT_VERSION, "terrain": ep.terrain, "source": ep.source,
               "seed": int(ep.seed), "meta": ep.meta}
     arrays["header_json"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return write_atomic(path, buf.getvalue(), fsync=True)
 
 
 def load_npz(path: str | Path) -> Episode:

@@ -474,8 +474,8 @@ def _checked(episodes: list[Episode], dataset_id: str) -> list[Episode]:
 
 def dataset_metadata(episodes: Sequence[Episode], dataset_id: str, description: str | None = None) -> dict:
     """The dataset-level metadata excavrl writes (Minari's keys and the `excavrl_*` ones)."""
-    from ..experiments.provenance import versions
     from ..primitives import PARAMETER_HIGH, PARAMETER_LOW, PARAMETER_NAMES, PARAMETER_UNITS
+    from ..runtime.provenance import versions
 
     terrains = sorted({ep.terrain for ep in episodes}, key=_terrain_order)
     sources = [s for s in SOURCES if any(ep.source == s for ep in episodes)]
@@ -697,7 +697,7 @@ def _fsync_dir(folder: Path) -> None:
 
 def _write_namespace_metadata(root: Path, dataset_id: str) -> None:
     """Minari's `namespace_metadata.json` files, so `minari list local` groups the datasets."""
-    from ..experiments.provenance import write_json_atomic
+    from ..runtime.provenance import write_json_atomic
 
     parts = dataset_id.split("/")[:-1]
     for depth in range(1, len(parts) + 1):

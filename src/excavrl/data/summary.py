@@ -8,8 +8,7 @@ re-analysed: they are unions of the per-source ones.
 
 from __future__ import annotations
 
-import os
-import tempfile
+import io
 from collections.abc import Callable
 from pathlib import Path
 
@@ -64,7 +63,7 @@ def summarize(data_dir: DataDirLike, out_dir: str | Path,
     `progress(dataset_id)` is called before each dataset is read (reading ~600 episodes
     takes seconds). Returns what summary.json holds.
     """
-    from ..experiments.provenance import versions, write_json_atomic
+    from ..runtime.provenance import versions, write_json_atomic
 
     dd = as_data_dir(data_dir)
     out_dir = check_writable(out_dir)
@@ -137,15 +136,11 @@ def _histograms(per_episode: dict, quantity: str, label: str, path: Path) -> Pat
         ax.set_xlabel(label)
         ax.set_ylabel("episodes")
         ax.legend(fontsize="small")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            fig.savefig(f, format="png", dpi=110)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    from ..runtime.provenance import write_atomic
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    return write_atomic(path, buf.getvalue())
 
 
 def _symlog(x: float) -> float:

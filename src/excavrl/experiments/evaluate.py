@@ -44,7 +44,7 @@ def build_policy(spec: dict):
 
 def trial_metrics(result, agent_dt_s: float) -> dict:
     """What a table cell needs from one trial (SI units)."""
-    return {"seed": result.seed, "return": result.episode_return, "success": result.success,
+    return {"seed": result.seed, "train_seed": None, "return": result.episode_return, "success": result.success,
             "jammed": result.jammed, "steps": result.steps, "duration_s": result.steps * agent_dt_s,
             "mean_contact_force_N": result.mean_contact_force_N,
             "max_contact_force_N": result.max_contact_force_N, "unstable": result.unstable}
@@ -60,27 +60,11 @@ def _trial(task: tuple) -> dict:
     return {"terrain": terrain, **trial_metrics(r, 1.0 / env.unwrapped.config.agent_rate_hz)}
 
 
-def evaluate(terrain: str, spec: dict, seeds: list[int], workers: int, description: str = "evaluate") -> list[dict]:
-    """Run one trial per seed; returns the per-trial metrics in seed order."""
-    return run_tasks(_trial, [(terrain, spec, s) for s in seeds], workers, description)
-
-
-def cell_stats(trials: list[dict]) -> dict:
-    """Mean +- std over trials as the paper reports, plus rates and every trial's max force."""
-    if not trials:
-        return {"n": 0}
-    ret = np.array([t["return"] for t in trials])
-    return {
-        "n": len(trials),
-        "return_mean": float(ret.mean()), "return_std": float(ret.std()),
-        "jam_rate": float(np.mean([t["jammed"] for t in trials])),
-        "success_rate": float(np.mean([t["success"] for t in trials])),
-        "duration_s_mean": float(np.mean([t["duration_s"] for t in trials])),
-        "duration_s_std": float(np.std([t["duration_s"] for t in trials])),
-        "mean_contact_force_N": float(np.mean([t["mean_contact_force_N"] for t in trials])),
-        "mean_contact_force_N_std": float(np.std([t["mean_contact_force_N"] for t in trials])),
-        "max_contact_force_N": [float(t["max_contact_force_N"]) for t in trials],
-    }
+def evaluate(terrain: str, spec: dict, seeds: list[int], workers: int, description: str = "evaluate",
+             train_seed: int | None = None) -> list[dict]:
+    """Run one trial per seed; returns the per-trial metrics in seed order (cell statistics: stats.py)."""
+    trials = run_tasks(_trial, [(terrain, spec, s) for s in seeds], workers, description)
+    return [{**t, "train_seed": train_seed} for t in trials]
 
 
 def episode_trials(episodes, agent_dt_s: float = 0.1) -> list[dict]:
@@ -88,7 +72,8 @@ def episode_trials(episodes, agent_dt_s: float = 0.1) -> list[dict]:
     out = []
     for ep in episodes:
         w = ep.infos["wrench"][1:]
-        out.append({"seed": ep.seed, "return": ep.episode_return, "success": ep.success, "jammed": ep.jammed,
+        out.append({"seed": ep.seed, "train_seed": None, "return": ep.episode_return, "success": ep.success,
+                    "jammed": ep.jammed,
                     "steps": ep.length, "duration_s": ep.length * agent_dt_s,
                     "mean_contact_force_N": float(np.mean(np.hypot(w[:, 0], w[:, 1]))),
                     "max_contact_force_N": float(ep.infos["max_contact_force_N"][-1]), "unstable": False})

@@ -6,7 +6,7 @@ import json
 import os
 import platform
 import subprocess
-import tempfile
+import uuid
 from importlib import metadata
 from pathlib import Path
 
@@ -27,20 +27,32 @@ def versions() -> dict:
     return out
 
 
-def write_json_atomic(path: str | Path, payload: dict) -> Path:
-    """Write JSON to a temporary name, then rename: a kill never leaves half a file."""
+def write_atomic(path: str | Path, data: str | bytes, fsync: bool = False) -> Path:
+    """Write text or bytes to a unique temporary name beside `path`, then rename over it.
+
+    A kill never leaves half a file under `path`. The temporary file is opened with
+    normal permissions (the umask applies; mkstemp's 0600 would survive the rename).
+    `fsync` forces the bytes to disk before the rename (committed episodes).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
     try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2, default=_default)
-            f.write("\n")
+        with open(tmp, "xb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
     return path
+
+
+def write_json_atomic(path: str | Path, payload: dict) -> Path:
+    """Write JSON atomically (see `write_atomic`)."""
+    return write_atomic(path, json.dumps(payload, indent=2, default=_default) + "\n")
 
 
 def _default(obj):

@@ -1,0 +1,328 @@
+"""The report's figures, one function each; every one writes a PNG atomically and returns its path.
+
+    duration_force       average penetration duration and contact force per terrain,
+                         demonstrations vs RL policies (the paper's Fig. "average force/duration")
+    jamming_free         jamming-free rate vs maximum contact force allowed, pooled over the
+                         training terrains and per terrain (the paper's case study figure)
+    training_curves      every loss column of the training-curve CSVs, one panel per loss
+    z_demo_projection    the z_demo points projected on their first two principal components
+    filmstrips           per terrain, the vertical_downward and the learned-policy pictures
+
+A figure whose inputs are missing raises `FigureSkipped` with the reason (the report
+records it and goes on). Each method has one colour everywhere (`METHOD_COLOURS`), each
+terrain one colour. Matplotlib is used through its object API on the Agg canvas: no
+pyplot state, no display needed.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..runtime.provenance import write_atomic
+from .stats import force_thresholds, jamming_free_rate, pooled_trials
+from .tables import method_label, terrain_label
+
+METHOD_COLOURS = {
+    "vertical_downward": "#7f7f7f", "demos_scripted": "#8c564b", "demos_teleop": "#9467bd", "bc": "#bcbd22",
+    "iql": "#1f77b4", "iql_finetuned": "#17becf", "general": "#ff7f0e", "general_finetuned": "#d62728",
+}
+TERRAIN_COLOURS = {
+    "sand": "#e0b050", "pea_pebbles": "#7f7f7f", "marble_chips": "#1f77b4", "red_mulch": "#d62728",
+    "wood_blocks": "#8c564b", "fragmented_rocks": "#2ca02c",
+}
+_FALLBACK = ("#e377c2", "#98df8a", "#c5b0d5", "#ffbb78", "#aec7e8", "#f7b6d2")
+DEMOS = ("demos_scripted", "demos_teleop")
+POLICIES = ("iql", "iql_finetuned", "general", "general_finetuned")  # learned RL policies
+BAR_METHODS = (*DEMOS, *POLICIES)
+CURVE_METHODS = ("vertical_downward", *DEMOS, "bc", *POLICIES)
+FILMSTRIP_METHODS = ("vertical_downward", "iql")
+DPI = 110
+
+
+class FigureSkipped(Exception):
+    """A figure's inputs are missing or unreadable; the message says which and why."""
+
+
+def method_colour(method: str) -> str:
+    return METHOD_COLOURS.get(method) or _FALLBACK[sum(map(ord, method)) % len(_FALLBACK)]
+
+
+def terrain_colour(terrain: str) -> str:
+    return TERRAIN_COLOURS.get(terrain) or _FALLBACK[sum(map(ord, terrain)) % len(_FALLBACK)]
+
+
+def _figure(width: float, height: float):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height), layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig, path: str | Path) -> Path:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=DPI)
+    return write_atomic(path, buf.getvalue())
+
+
+def _terrains(results: dict) -> list[str]:
+    return list(dict.fromkeys([*results["terrains"]["training"], *results["terrains"]["held_out"]]))
+
+
+def duration_force(results: dict, stats: dict, path: str | Path) -> Path:
+    """Grouped bars per terrain: mean penetration duration (s) and mean contact force (N), +- std over trials."""
+    terrains = [t for t in _terrains(results) if any(m in stats.get(t, {}) for m in BAR_METHODS)]
+    methods = [m for m in BAR_METHODS if any(m in stats.get(t, {}) for t in terrains)]
+    if not terrains or not {*DEMOS} & {*methods} or not {*POLICIES} & {*methods}:
+        raise FigureSkipped("needs demonstration and RL-policy cells (demos_* and iql/general*); none in results")
+    fig = _figure(max(7.0, 1.5 * len(terrains) + 2.5), 6.4)
+    axes = fig.subplots(2, 1, sharex=True)
+    width = 0.8 / len(methods)
+    x = np.arange(len(terrains))
+    quantities = (("duration_mean_s", "duration_std_s", "penetration duration (s)"),
+                  ("contact_force_mean_N", "contact_force_std_N", "mean contact force (N)"))
+    for ax, (key, err, label) in zip(axes, quantities, strict=True):
+        for j, m in enumerate(methods):
+            cells = [stats.get(t, {}).get(m) for t in terrains]
+            mean = [np.nan if c is None or c[key] is None else c[key] for c in cells]
+            std = [0.0 if c is None or c[err] is None else c[err] for c in cells]
+            ax.bar(x - 0.4 + width * (j + 0.5), mean, width, yerr=std, capsize=2, color=method_colour(m),
+                   label=method_label(m), error_kw={"elinewidth": 0.8})
+        ax.set_ylabel(label)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].set_title("Demonstrations vs RL policies (bars: mean; whiskers: ± std over trials; "
+                      "duration over non-jammed trials)", fontsize=9)
+    axes[1].set_xticks(x, [terrain_label(t) for t in terrains])
+    axes[0].legend(fontsize="small", ncols=min(3, len(methods)))
+    return _save(fig, path)
+
+
+def _log_force_axis(ax) -> None:
+    """A log force axis labelled 10, 20, 50, 100, ... in plain numbers."""
+    from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
+
+    ax.set_xscale("log")
+    ax.xaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    ax.xaxis.set_major_formatter(ScalarFormatter())
+    ax.xaxis.set_minor_formatter(NullFormatter())
+
+
+def jamming_free(results: dict, stats: dict, path: str | Path) -> Path:
+    """Jamming-free rate vs the maximum contact force allowed: pooled over training terrains, and per terrain."""
+    cells = results["cells"]
+    terrains = [t for t in _terrains(results) if any(m in cells.get(t, {}) for m in CURVE_METHODS)]
+    training = [t for t in results["terrains"]["training"] if t in terrains]
+    methods = [m for m in CURVE_METHODS if any(m in cells.get(t, {}) for t in terrains)]
+    if not methods:
+        raise FigureSkipped("no trials of any method in results['cells']")
+    all_trials = [c["trials"] for t in terrains for c in cells[t].values()]
+    grid = force_thresholds(all_trials, 400)
+    forces = np.array([tr["max_contact_force_N"] for trials in all_trials for tr in trials], dtype=float)
+    log_x = bool((forces > 0).all() and forces.max() > 10 * forces.min())  # a jamming method dwarfs the rest
+    if log_x:
+        grid = np.geomspace(0.8 * forces.min(), 1.05 * forces.max(), 400)
+    cols = min(3, len(terrains))
+    rows = math.ceil(len(terrains) / cols)
+    fig = _figure(4.6 + 3.0 * cols, max(4.2, 2.6 * rows))
+    gs = fig.add_gridspec(rows, cols + 2)
+    big = fig.add_subplot(gs[:, :2])
+    for m in methods:
+        trials = pooled_trials(cells, training, m)
+        if trials:
+            big.step(grid, jamming_free_rate(trials, grid), where="post", color=method_colour(m), lw=1.8,
+                     label=f"{method_label(m)} (n={len(trials)})")
+    big.set_title("Pooled over the training terrains", fontsize=10)
+    big.set_xlabel("maximum contact force allowed (N)" + (", log scale" if log_x else ""))
+    big.set_ylabel("jamming-free rate")
+    big.set_ylim(-0.02, 1.02)
+    big.grid(alpha=0.3, which="both")
+    big.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.13), ncols=2)
+    if log_x:
+        _log_force_axis(big)
+    for i, t in enumerate(terrains):
+        ax = fig.add_subplot(gs[i // cols, 2 + i % cols])
+        for m in methods:
+            if m in cells[t]:
+                ax.step(grid, jamming_free_rate(cells[t][m]["trials"], grid), where="post",
+                        color=method_colour(m), lw=1.2)
+        ax.set_title(terrain_label(t) + (" (held out)" if t not in training else ""), fontsize=9)
+        ax.set_ylim(-0.02, 1.02)
+        if log_x:
+            _log_force_axis(ax)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+        if i // cols == rows - 1:
+            ax.set_xlabel("max force allowed (N)", fontsize=8)
+        if i % cols == 0:
+            ax.set_ylabel("jamming-free rate", fontsize=8)
+    fig.suptitle("Jamming-free rate: fraction of trials not jammed whose max contact force stayed ≤ the limit",
+                 fontsize=10)
+    return _save(fig, path)
+
+
+def read_curve_csv(path: str | Path) -> dict[str, np.ndarray]:
+    """Columns of a training-curve CSV as float arrays (non-numeric cells become NaN); needs a 'step' column."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows or "step" not in rows[0]:
+        raise ValueError(f"{path}: no rows, or no 'step' column (columns: {list(rows[0]) if rows else []})")
+
+    def num(v: str | None) -> float:
+        try:
+            return float(v)
+        except (TypeError, ValueError):
+            return float("nan")
+
+    return {k: np.array([num(r.get(k)) for r in rows]) for k in rows[0]}
+
+
+def smooth(y: np.ndarray, window: int) -> np.ndarray:
+    """Centred moving average over `window` points (no lag); NaNs are left out of each average."""
+    y = np.asarray(y, dtype=float)
+    if window <= 1 or y.size == 0:
+        return y.copy()
+    ok = np.isfinite(y)
+    kernel = np.ones(window)
+    total = np.convolve(np.where(ok, y, 0.0), kernel, mode="same")
+    count = np.convolve(ok.astype(float), kernel, mode="same")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, total / count, np.nan)
+
+
+SMOOTH_FRACTION = 0.04  # the moving-average window, as a fraction of a run's logged points
+
+
+def training_curves(results: dict, out_dir: str | Path, path: str | Path, notes: list[str] | None = None) -> Path:
+    """One panel per loss column across all runs' CSVs; a faint raw line and a smoothed line per run."""
+    curves: dict[str, dict[str, np.ndarray]] = {}
+    for name, rel in results["training_curves"].items():
+        try:
+            curves[name] = read_curve_csv(Path(out_dir) / rel)
+        except (OSError, ValueError, csv.Error) as exc:
+            if notes is not None:
+                notes.append(f"training curve {name}: {exc}")
+    if not curves:
+        raise FigureSkipped("no readable training-curve CSV" + ("" if results["training_curves"]
+                                                                 else " (results['training_curves'] is empty)"))
+    losses = list(dict.fromkeys(k for c in curves.values() for k in c if k != "step"))
+    if not losses:
+        raise FigureSkipped("the training-curve CSVs have no column besides 'step'")
+    cols = min(3, len(losses))
+    rows = math.ceil(len(losses) / cols)
+    fig = _figure(4.4 * cols + 2.2, 3.2 * rows)
+    axes = fig.subplots(rows, cols, squeeze=False)
+    palette = [f"C{i}" for i in range(10)] + list(_FALLBACK)
+    for ax, loss in zip(axes.flat, losses, strict=False):
+        lo, hi = np.inf, -np.inf
+        for i, (run, c) in enumerate(curves.items()):
+            if loss not in c:
+                continue
+            colour = palette[i % len(palette)]
+            ax.plot(c["step"], c[loss], color=colour, lw=0.6, alpha=0.25)
+            ax.plot(c["step"], smooth(c[loss], int(SMOOTH_FRACTION * len(c[loss]))), color=colour, lw=1.4,
+                    label=run)
+            finite = c[loss][np.isfinite(c[loss])]
+            lo = min(lo, float(finite.min(initial=np.inf)))
+            hi = max(hi, float(finite.max(initial=-np.inf)))
+        log_y = lo > 0 and hi > 10 * lo  # positive losses over more than a decade
+        if log_y:
+            ax.set_yscale("log")
+        ax.set_title(loss, fontsize=9)
+        ax.set_xlabel("training step")
+        ax.set_ylabel(f"{loss} (log scale)" if log_y else loss)
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(losses):]:
+        ax.axis("off")
+    legend = {}
+    for ax in axes.flat:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            legend.setdefault(label, handle)
+    fig.legend(legend.values(), legend.keys(), loc="outside right upper", fontsize="x-small")
+    fig.suptitle(f"Training curves (faint: as logged; solid: centred moving average over {SMOOTH_FRACTION:.0%} "
+                 "of each run's points)", fontsize=10)
+    return _save(fig, path)
+
+
+def pca_2d(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centred points projected on their first two principal axes (SVD) and those axes' variance fractions."""
+    x = np.asarray(points, dtype=float)
+    x = x - x.mean(axis=0)
+    _, s, vt = np.linalg.svd(x, full_matrices=False)
+    var = s**2
+    frac = var / var.sum() if var.sum() > 0 else np.zeros_like(var)
+    proj = x @ vt[:2].T
+    if proj.shape[1] < 2:  # 1-D z: a zero second axis
+        proj = np.column_stack([proj, np.zeros(len(x))])
+        frac = np.append(frac, 0.0)
+    return proj, frac[:2]
+
+
+def z_demo_projection(results: dict, path: str | Path) -> Path:
+    """The z_demo points (one per demo subset) on their first two principal components, coloured by terrain."""
+    z = results.get("z_demo")
+    if not z or len(z["points"]) < 2:
+        raise FigureSkipped("results['z_demo'] is null or has fewer than 2 points")
+    proj, frac = pca_2d(np.array(z["points"], dtype=float))
+    fig = _figure(6.0, 4.8)
+    ax = fig.subplots()
+    for t in dict.fromkeys(z["terrains"]):
+        idx = [i for i, tt in enumerate(z["terrains"]) if tt == t]
+        ax.scatter(proj[idx, 0], proj[idx, 1], s=28, color=terrain_colour(t), label=terrain_label(t),
+                   edgecolor="black", linewidth=0.4)
+    acc = z.get("probe_accuracy")
+    ax.set_title(f"z_demo of {len(proj)} demonstration subsets, first two principal components\n"
+                 "terrain probe accuracy: " + ("not measured" if acc is None else f"{acc:.2f}"), fontsize=9)
+    ax.set_xlabel(f"PC1 ({frac[0]:.0%} of variance, dimensionless)")
+    ax.set_ylabel(f"PC2 ({frac[1]:.0%} of variance, dimensionless)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    return _save(fig, path)
+
+
+def filmstrips(results: dict, out_dir: str | Path, path: str | Path, notes: list[str] | None = None) -> Path:
+    """One row per terrain: the vertical_downward and learned-policy (iql) pictures; missing ones say so."""
+    import matplotlib.image as mpimg
+
+    strips = results["filmstrips"]
+    terrains = [t for t in _terrains(results) if t in strips] + [t for t in strips if t not in _terrains(results)]
+    images: dict[tuple[str, str], np.ndarray | str] = {}
+    for t in terrains:
+        for m in FILMSTRIP_METHODS:
+            rel = strips[t].get(m)
+            if rel is None:
+                images[t, m] = "not recorded"
+                continue
+            try:
+                images[t, m] = mpimg.imread(Path(out_dir) / rel, format="png")
+            except (OSError, ValueError, SyntaxError) as exc:
+                images[t, m] = f"missing: {rel}"
+                if notes is not None:
+                    notes.append(f"filmstrip {t}/{m}: cannot read {rel} ({type(exc).__name__})")
+    if not any(isinstance(v, np.ndarray) for v in images.values()):
+        raise FigureSkipped("no readable filmstrip picture" + ("" if strips else " (results['filmstrips'] is empty)"))
+    first = next(v for v in images.values() if isinstance(v, np.ndarray))
+    aspect = first.shape[0] / first.shape[1]  # height / width of the pictures
+    fig = _figure(10.0, len(terrains) * min(4.0, max(1.2, 5.0 * aspect)) + 0.6)
+    axes = fig.subplots(len(terrains), len(FILMSTRIP_METHODS), squeeze=False)
+    for i, t in enumerate(terrains):
+        for j, m in enumerate(FILMSTRIP_METHODS):
+            ax = axes[i, j]
+            img = images[t, m]
+            if isinstance(img, np.ndarray):
+                ax.imshow(img)
+            else:
+                ax.text(0.5, 0.5, img, ha="center", va="center", fontsize=9, transform=ax.transAxes)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0:
+                ax.set_title(method_label(m), fontsize=10)
+            if j == 0:
+                ax.set_ylabel(terrain_label(t), fontsize=10)
+    fig.suptitle("Filmstrips: vertical downward vs the learned policy, per terrain", fontsize=10)
+    return _save(fig, path)

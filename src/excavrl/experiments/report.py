@@ -1,0 +1,565 @@
+"""The reproduction report: `write_report(out_dir)` turns `<out_dir>/results.json` into tables, figures,
+report.md and a self-contained report.html, and checks the paper's claims one by one.
+
+results.json (written by the pipeline; `validate_results` checks exactly this, every key
+required, extra keys allowed and ignored):
+
+    {
+      "preset": str,                          # "quick", "paper", ...
+      "config": {...},                        # the exact pipeline config, any JSON object
+      "versions": {...},                      # package versions, git commit (runtime.provenance.versions())
+      "terrains": {"training": [str, ...],    # e.g. sand, pea_pebbles, marble_chips, red_mulch, wood_blocks
+                   "held_out": [str, ...]},   # e.g. fragmented_rocks
+      "methods": [str, ...],                  # vertical_downward, demos_scripted, demos_teleop, bc, iql,
+                                              # iql_finetuned, general, general_finetuned
+      "cells": {terrain: {method: {           # terrain in terrains, method in methods; a method may be
+          "n": int,                           # absent for a terrain (bc on fragmented_rocks); n == len(trials)
+          "trials": [{"seed": int,            # evaluation seed (bed and first contact)
+                      "train_seed": int|null, # training seed of the policy; null for baselines and demos
+                      "return": float, "success": bool, "jammed": bool,
+                      "steps": int,           # agent steps
+                      "duration_s": float, "mean_contact_force_N": float, "max_contact_force_N": float}, ...]}}},
+      "training_curves": {name: path},        # name e.g. "iql/sand/seed0"; path of a CSV relative to out_dir
+                                              # with a 'step' column and loss columns (q_loss, v_loss, ...)
+      "z_demo": {"points": [[float, ...], ...],   # one z_demo per demo subset, all of one length (5 in
+                 "terrains": [str, ...],          # the paper's config); the terrain of each point
+                 "probe_accuracy": float|null} | null,   # terrain classification accuracy from z_demo
+      "filmstrips": {terrain: {method: path}},    # PNGs relative to out_dir (vertical_downward, iql)
+      "wall_time_s": {stage: float},
+      "peak_rss_MB": float|null
+    }
+
+Numbers must be finite; forces and durations >= 0. Missing *inputs* (an empty
+training_curves, z_demo null, a picture or CSV not on disk, a method absent on a terrain)
+are not errors: that figure or cell is skipped and the reason recorded under "skipped".
+
+Outputs in out_dir: table2.md/.csv, table3.md/.csv, figures/*.png, report.md,
+report.html, report.json (cell statistics, claims, skipped). Every file is written to a
+temporary name and renamed, so no half-written file is ever read as a result; a figure
+skipped this time has its older PNG removed, so no stale picture is presented either.
+How each number is computed: docs/report.md and `excavrl.experiments.stats`.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ..runtime.provenance import write_atomic
+from . import figures as fg
+from .stats import BOOT_SEED, N_BOOT, all_cell_stats, jamming_free_rate, pooled_trials
+from .tables import table2, table3, write_table
+
+RESULTS_FILE = "results.json"
+FIGURES_DIR = "figures"
+RIGID_TERRAINS = ("pea_pebbles", "marble_chips", "red_mulch", "wood_blocks", "fragmented_rocks")
+JAM_RATE_JAMS = 0.8  # claim 1: vertical downward "jams" on a terrain at this jam rate or above
+MOST = 0.8  # claims 1 and 3: the fraction of terrains that must agree (4 of 5)
+FINETUNE_FRACTION = 0.6  # claim 4: fine-tuning must improve this fraction of the terrains (3 of 5)
+SERVES_MIN_SUCCESS = 0.8  # claim 5: a policy "serves" a terrain with no jam and at least this success rate
+DEMOS = fg.DEMOS
+JAM_FREE_POLICIES = ("iql", "iql_finetuned")  # claim 6: the learned policies compared with the demonstrations
+
+HOLDS_CI = "holds (CI separated)"
+HOLDS_MEANS = "holds on means"
+HOLDS = "holds"
+FAILS = "does not hold"
+NOT_MEASURED = "not measured"
+
+TRIAL_FIELDS = {"seed": "int", "train_seed": "int|null", "return": "number", "success": "bool", "jammed": "bool",
+                "steps": "int", "duration_s": "number>=0", "mean_contact_force_N": "number>=0",
+                "max_contact_force_N": "number>=0"}
+
+
+class ResultsError(ValueError):
+    """results.json is missing a key or holds a value of the wrong kind; the message names the key."""
+
+
+# ---------------------------------------------------------------- loading and validation
+
+def _is(kind: str, v) -> bool:
+    number = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    return {"str": isinstance(v, str), "dict": isinstance(v, dict), "list": isinstance(v, list),
+            "bool": isinstance(v, bool), "int": isinstance(v, int) and not isinstance(v, bool),
+            "int|null": v is None or (isinstance(v, int) and not isinstance(v, bool)),
+            "number": number, "number>=0": number and v >= 0, "number|null": v is None or number}[kind]
+
+
+class _Checker:
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, message: str):
+        raise ResultsError(f"{self.source}: {message}. The schema is in the docstring of "
+                           "excavrl.experiments.report; rerun the pipeline to rewrite the file.")
+
+    def get(self, obj: dict, key: str, where: str, kind: str):
+        name = f"{where}.{key}" if where else key
+        if key not in obj:
+            self.fail(f"missing key '{name}' (expected {kind})")
+        value = obj[key]
+        if not _is(kind, value):
+            self.fail(f"'{name}' must be {kind}, got {json.dumps(value)[:80]} ({type(value).__name__})")
+        return value
+
+    def items(self, values: list, where: str, kind: str) -> list:
+        for i, v in enumerate(values):
+            if not _is(kind, v):
+                self.fail(f"'{where}[{i}]' must be {kind}, got {json.dumps(v)[:80]}")
+        return values
+
+    def mapping(self, obj: dict, where: str, kind: str) -> dict:
+        for k, v in obj.items():
+            if not _is(kind, v):
+                self.fail(f"'{where}.{k}' must be {kind}, got {json.dumps(v)[:80]}")
+        return obj
+
+
+def validate_results(results: object, source: str = RESULTS_FILE) -> dict:
+    """Check `results` against the schema above; returns it unchanged, or raises ResultsError naming the key."""
+    c = _Checker(source)
+    if not isinstance(results, dict):
+        c.fail(f"the top level must be a JSON object, got {type(results).__name__}")
+    c.get(results, "preset", "", "str")
+    c.get(results, "config", "", "dict")
+    c.get(results, "versions", "", "dict")
+    terrains = c.get(results, "terrains", "", "dict")
+    training = c.items(c.get(terrains, "training", "terrains", "list"), "terrains.training", "str")
+    held_out = c.items(c.get(terrains, "held_out", "terrains", "list"), "terrains.held_out", "str")
+    if not training:
+        c.fail("'terrains.training' is empty: at least one training terrain is needed")
+    methods = c.items(c.get(results, "methods", "", "list"), "methods", "str")
+    for terrain, cell_methods in c.get(results, "cells", "", "dict").items():
+        if terrain not in training and terrain not in held_out:
+            c.fail(f"'cells.{terrain}': terrain not listed in terrains.training or terrains.held_out "
+                   f"({', '.join(training + held_out)})")
+        if not isinstance(cell_methods, dict):
+            c.fail(f"'cells.{terrain}' must be dict (method -> cell), got {type(cell_methods).__name__}")
+        for method, cell in cell_methods.items():
+            where = f"cells.{terrain}.{method}"
+            if method not in methods:
+                c.fail(f"'{where}': method not listed in 'methods' ({', '.join(methods)})")
+            if not isinstance(cell, dict):
+                c.fail(f"'{where}' must be dict with n and trials, got {type(cell).__name__}")
+            n = c.get(cell, "n", where, "int")
+            trials = c.get(cell, "trials", where, "list")
+            if n != len(trials):
+                c.fail(f"'{where}.n' is {n} but {where}.trials holds {len(trials)} trials")
+            for i, trial in enumerate(trials):
+                if not isinstance(trial, dict):
+                    c.fail(f"'{where}.trials[{i}]' must be dict, got {type(trial).__name__}")
+                for key, kind in TRIAL_FIELDS.items():
+                    c.get(trial, key, f"{where}.trials[{i}]", kind)
+    c.mapping(c.get(results, "training_curves", "", "dict"), "training_curves", "str")
+    if "z_demo" not in results:
+        c.fail("missing key 'z_demo' (expected dict or null)")
+    z = results["z_demo"]
+    if z is not None:
+        if not isinstance(z, dict):
+            c.fail(f"'z_demo' must be dict or null, got {type(z).__name__}")
+        points = c.get(z, "points", "z_demo", "list")
+        for i, p in enumerate(points):
+            if not isinstance(p, list) or not p:
+                c.fail(f"'z_demo.points[{i}]' must be a non-empty list of numbers")
+            c.items(p, f"z_demo.points[{i}]", "number")
+            if len(p) != len(points[0]):
+                c.fail(f"'z_demo.points[{i}]' has {len(p)} numbers, points[0] has {len(points[0])}")
+        zt = c.items(c.get(z, "terrains", "z_demo", "list"), "z_demo.terrains", "str")
+        if len(zt) != len(points):
+            c.fail(f"'z_demo.terrains' has {len(zt)} names for {len(points)} points: one per point is needed")
+        c.get(z, "probe_accuracy", "z_demo", "number|null")
+    for terrain, by_method in c.get(results, "filmstrips", "", "dict").items():
+        if not isinstance(by_method, dict):
+            c.fail(f"'filmstrips.{terrain}' must be dict (method -> path), got {type(by_method).__name__}")
+        c.mapping(by_method, f"filmstrips.{terrain}", "str")
+    c.mapping(c.get(results, "wall_time_s", "", "dict"), "wall_time_s", "number")
+    c.get(results, "peak_rss_MB", "", "number|null")
+    return results
+
+
+def load_results(out_dir: str | Path) -> dict:
+    """`<out_dir>/results.json`, validated (ResultsError if malformed, FileNotFoundError if absent)."""
+    path = Path(out_dir) / RESULTS_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no results file. Run the pipeline with this --out folder first.")
+    try:
+        results = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ResultsError(f"{path}: not valid JSON ({exc}); rerun the pipeline to rewrite it.") from exc
+    return validate_results(results, str(path))
+
+
+# ---------------------------------------------------------------- claims
+
+def _count_verdict(outcomes: Sequence[tuple[bool | None, bool]], need: int, with_ci: bool = True) -> str:
+    """Verdict of "at least `need` of these comparisons hold": outcomes are (holds or None if unmeasured,
+    holds with CIs separated)."""
+    measured = [o for o in outcomes if o[0] is not None]
+    wins = sum(bool(o[0]) for o in measured)
+    if not measured:
+        return NOT_MEASURED
+    if wins >= need:
+        if not with_ci:
+            return HOLDS
+        return HOLDS_CI if sum(bool(o[0]) and o[1] for o in measured) >= need else HOLDS_MEANS
+    if wins + len(outcomes) - len(measured) < need:
+        return FAILS
+    return NOT_MEASURED
+
+
+def _combine(verdicts: Sequence[str]) -> str:
+    if FAILS in verdicts:
+        return FAILS
+    if NOT_MEASURED in verdicts or not verdicts:
+        return NOT_MEASURED
+    if all(v == HOLDS_CI for v in verdicts):
+        return HOLDS_CI
+    return HOLDS_MEANS if HOLDS_MEANS in verdicts else HOLDS
+
+
+def _cell(stats: dict, terrain: str, method: str) -> dict | None:
+    s = stats.get(terrain, {}).get(method)
+    return s if s is not None and s["n"] > 0 else None
+
+
+def _frac(s: dict, rate: str) -> str:
+    return f"{round(s[rate] * s['n'])}/{s['n']}"
+
+
+def _higher(a: dict | None, b: dict | None, key: str, lo: str, hi: str) -> tuple[bool | None, bool]:
+    """(a[key] > b[key], a's CI entirely above b's) or (None, False) if either is missing."""
+    if a is None or b is None or a[key] is None or b[key] is None:
+        return None, False
+    sep = a[lo] is not None and b[hi] is not None and a[lo] > b[hi]
+    return a[key] > b[key], sep
+
+
+def _compare_returns(stats: dict, terrains: Sequence[str], a: str, b: str) -> tuple[list, list[str]]:
+    """Per terrain: does method a's return mean beat b's (and are their CIs separated)? With the text."""
+    outcomes, parts = [], []
+    for t in terrains:
+        sa, sb = _cell(stats, t, a), _cell(stats, t, b)
+        o = _higher(sa, sb, "return_mean", "return_ci_low", "return_ci_high")
+        outcomes.append(o)
+        parts.append(f"{t} not measured" if o[0] is None else
+                     f"{t} {a} {sa['return_mean']:.2f} vs {b} {sb['return_mean']:.2f}" + (" (CI sep.)" if o[1] else ""))
+    return outcomes, parts
+
+
+def claim_vertical_jams(results: dict, stats: dict) -> dict:
+    terrains = [*results["terrains"]["training"], *results["terrains"]["held_out"]]
+    rigid = [t for t in RIGID_TERRAINS if t in terrains]
+    need = math.ceil(MOST * len(rigid))
+    outcomes, parts = [], []
+    for t in rigid:
+        s = _cell(stats, t, "vertical_downward")
+        outcomes.append((None if s is None else s["jam_rate"] >= JAM_RATE_JAMS, False))
+        parts.append(f"{t} {'not measured' if s is None else _frac(s, 'jam_rate')}")
+    sand = _cell(stats, "sand", "vertical_downward")
+    n_jam = sum(bool(o[0]) for o in outcomes)
+    measured = (f"jam rate >= {JAM_RATE_JAMS:g} on {n_jam} of {len(rigid)} rigid terrains (need {need}): "
+                + "; ".join(parts) + ". Sand (separately): "
+                + ("not measured" if sand is None else f"{_frac(sand, 'jam_rate')} jammed") + ".")
+    return {"id": 1, "claim": f"Vertical downward jams on the rigid-object terrains (jam rate >= {JAM_RATE_JAMS:g}"
+            f" on >= {need} of the {len(rigid)} rigid terrains; sand reported separately).",
+            "paper": "Table 2: 'Jamming' on all 6 terrains; text: 5 of 6 terrains jam (not sand).",
+            "measured": measured, "verdict": _count_verdict(outcomes, need, with_ci=False) if rigid else NOT_MEASURED}
+
+
+def claim_iql_beats_bc(results: dict, stats: dict) -> dict:
+    training = results["terrains"]["training"]
+    outcomes, parts = _compare_returns(stats, training, "iql", "bc")
+    wins = sum(bool(o[0]) for o in outcomes)
+    return {"id": 2, "claim": f"Offline RL (IQL) beats BC on all {len(training)} training terrains (return mean).",
+            "paper": "Table 2: IQL above BC on all 5 terrains.",
+            "measured": f"IQL above BC on {wins} of {len(training)} (return mean): " + "; ".join(parts) + ".",
+            "verdict": _count_verdict(outcomes, len(training))}
+
+
+def claim_faster_gentler(results: dict, stats: dict) -> dict:
+    training = results["terrains"]["training"]
+    need = math.ceil(MOST * len(training))
+    verdicts, parts = [], []
+    for demo in DEMOS:
+        for key, lo, hi, what in (("duration_mean_s", "duration_ci_low_s", "duration_ci_high_s", "faster"),
+                                  ("contact_force_mean_N", "contact_force_ci_low_N", "contact_force_ci_high_N",
+                                   "lower force")):
+            # lower is better: demo's value above the policy's, the demo's CI above the policy's
+            outcomes = [_higher(_cell(stats, t, demo), _cell(stats, t, "iql"), key, lo, hi) for t in training]
+            verdicts.append(_count_verdict(outcomes, need))
+            n_meas = sum(o[0] is not None for o in outcomes)
+            losers = [t for t, o in zip(training, outcomes, strict=True) if o[0] is False]
+            parts.append(f"{what} than {demo} on {sum(bool(o[0]) for o in outcomes)}/{n_meas} measured "
+                         f"(CI sep. {sum(bool(o[0]) and o[1] for o in outcomes)})"
+                         + (f", not on {', '.join(losers)}" if losers else ""))
+    return {"id": 3, "claim": "Learned policies (IQL) penetrate faster and with smaller mean contact force than "
+            f"the demonstrations (scripted and teleop), on >= {need} of {len(training)} training terrains each.",
+            "paper": "Fig. 'average penetration duration and contact force': RL faster and gentler than the "
+            "demonstrations, with exceptions (fine-tuned RL force on wood blocks).",
+            "measured": "IQL " + "; ".join(parts) + ".", "verdict": _combine(verdicts)}
+
+
+def claim_finetuning(results: dict, stats: dict) -> dict:
+    training = results["terrains"]["training"]
+    need = math.ceil(FINETUNE_FRACTION * len(training))
+    outcomes, parts = _compare_returns(stats, training, "iql_finetuned", "iql")
+    wins = sum(bool(o[0]) for o in outcomes)
+    return {"id": 4, "claim": f"Fine-tuning improves IQL on >= {need} of {len(training)} training terrains "
+            "(return mean).", "paper": "Table 2: 3 of 5 improved (sand, pea pebbles, marble chips).",
+            "measured": f"improved on {wins} of {len(training)} (return mean): " + "; ".join(parts) + ".",
+            "verdict": _count_verdict(outcomes, need)}
+
+
+def claim_general(results: dict, stats: dict) -> dict:
+    training, held_out = results["terrains"]["training"], results["terrains"]["held_out"]
+    serve, unseen, parts = [], [], []
+    for t in [*training, *held_out]:
+        s = _cell(stats, t, "general")
+        if t in training:
+            serve.append((None if s is None else s["jam_rate"] == 0 and s["success_rate"] >= SERVES_MIN_SUCCESS,
+                          False))
+        else:
+            unseen.append((None if s is None else s["jam_rate"] == 0, False))
+        parts.append(f"{t}{' (unseen)' if t in held_out else ''} " + (
+            "not measured" if s is None else f"success {_frac(s, 'success_rate')}, jammed {_frac(s, 'jam_rate')}"))
+    verdict = _combine([_count_verdict(serve, len(serve), with_ci=False),
+                        _count_verdict(unseen, len(unseen), with_ci=False) if unseen else NOT_MEASURED])
+    return {"id": 5, "claim": "One general policy serves all training terrains (no jam, success rate >= "
+            f"{SERVES_MIN_SUCCESS:g} on each) and handles the unseen terrain(s) without jamming (jam rate 0).",
+            "paper": "Table 3: the general policy succeeds on all 5 training terrains and on fragmented rocks "
+            "without jamming.", "measured": "General policy: " + "; ".join(parts) + ".", "verdict": verdict}
+
+
+def claim_jamming_free(results: dict, stats: dict) -> dict:
+    cells, training = results["cells"], results["terrains"]["training"]
+    outcomes, parts = [], []
+    for policy in JAM_FREE_POLICIES:
+        for demo in DEMOS:
+            both = [t for t in training if policy in cells.get(t, {}) and demo in cells.get(t, {})]
+            p, d = pooled_trials(cells, both, policy), pooled_trials(cells, both, demo)
+            if not p or not d:
+                outcomes.append((None, False))
+                parts.append(f"{policy} vs {demo}: not measured")
+                continue
+            # The curves only change at observed maximum forces: checking there checks every limit.
+            grid = np.unique([t["max_contact_force_N"] for t in p + d])
+            diff = jamming_free_rate(p, grid) - jamming_free_rate(d, grid)
+            ok = bool((diff >= 0).all() and (diff > 0).any())
+            outcomes.append((ok, False))
+            worst = int(np.argmin(diff))
+            if ok:
+                found = f"at or above everywhere, largest margin {diff.max():+.2f}"
+            elif (diff < 0).any():
+                found = f"below at {int((diff < 0).sum())} limits (worst {diff[worst]:+.2f} at {grid[worst]:.1f} N)"
+            else:
+                found = "never above (the curves are equal)"
+            parts.append(f"{policy} vs {demo} (pooled over {len(both)} terrains, {len(grid)} limits): {found}")
+    return {"id": 6, "claim": "The jamming-free rate of the learned policies (IQL, fine-tuned IQL) is at or above "
+            "the demonstrations' at every force limit, and above at some (pooled over the training terrains).",
+            "paper": "Fig. 'jamming-free rate vs maximum contact force allowed': RL policies above demonstrations.",
+            "measured": "; ".join(parts) + ".", "verdict": _count_verdict(outcomes, len(outcomes), with_ci=False)}
+
+
+CLAIMS: tuple[Callable[[dict, dict], dict], ...] = (claim_vertical_jams, claim_iql_beats_bc, claim_faster_gentler,
+                                                     claim_finetuning, claim_general, claim_jamming_free)
+
+
+def evaluate_claims(results: dict, stats: dict) -> list[dict]:
+    """The paper's six claims, each {"id", "claim", "paper", "measured", "verdict"}; verdict one of
+    "holds (CI separated)", "holds on means", "holds" (no interval applies), "does not hold", "not measured"."""
+    return [claim(results, stats) for claim in CLAIMS]
+
+
+# ---------------------------------------------------------------- figures
+
+FIGURES = {  # file -> caption
+    "duration_force.png": "Average penetration duration (non-jammed trials) and mean contact force per terrain, "
+                          "demonstrations vs RL policies; whiskers ± std over trials.",
+    "jamming_free_rate.png": "Jamming-free rate versus the maximum contact force allowed.",
+    "training_curves.png": "Training losses (smoothed) for every run.",
+    "z_demo.png": "z_demo of each demonstration subset, first two principal components, by terrain.",
+    "filmstrips.png": "Vertical downward vs learned policy (IQL), one row per terrain.",
+}
+
+
+def _make_figures(results: dict, stats: dict, out_dir: Path, skipped: dict) -> dict[str, Path]:
+    fig_dir = out_dir / FIGURES_DIR
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    notes: dict[str, list[str]] = {"training_curves.png": [], "filmstrips.png": []}
+    makers = {
+        "duration_force.png": lambda p: fg.duration_force(results, stats, p),
+        "jamming_free_rate.png": lambda p: fg.jamming_free(results, stats, p),
+        "training_curves.png": lambda p: fg.training_curves(results, out_dir, p, notes["training_curves.png"]),
+        "z_demo.png": lambda p: fg.z_demo_projection(results, p),
+        "filmstrips.png": lambda p: fg.filmstrips(results, out_dir, p, notes["filmstrips.png"]),
+    }
+    made = {}
+    for name, make in makers.items():
+        path = fig_dir / name
+        try:
+            made[name] = make(path)
+        except fg.FigureSkipped as exc:
+            skipped[f"figures/{name}"] = str(exc)
+        except Exception as exc:  # noqa: BLE001 - one bad input must not cost the whole report
+            skipped[f"figures/{name}"] = f"failed: {type(exc).__name__}: {exc}"
+        if name not in made:
+            path.unlink(missing_ok=True)  # never leave an older run's picture beside this run's report
+        for i, note in enumerate(notes.get(name, [])):
+            skipped[f"figures/{name}#{i + 1}"] = note
+    return made
+
+
+# ---------------------------------------------------------------- rendering
+
+def _json_block(obj) -> str:
+    return json.dumps(obj, indent=2, sort_keys=True, default=str)
+
+
+def _wall_rows(results: dict) -> list[tuple[str, str]]:
+    rows = [(stage, f"{s:.1f} s ({s / 60:.1f} min)") for stage, s in results["wall_time_s"].items()]
+    total = sum(results["wall_time_s"].values())
+    rows.append(("total", f"{total:.1f} s ({total / 3600:.2f} h)"))
+    rss = results["peak_rss_MB"]
+    rows.append(("peak RSS", "not measured" if rss is None else f"{rss:.0f} MB"))
+    return rows
+
+
+def _claim_counts(claims: list[dict]) -> str:
+    held = sum(c["verdict"].startswith("holds") for c in claims)
+    return (f"{held} of {len(claims)} claims hold, {sum(c['verdict'] == FAILS for c in claims)} do not, "
+            f"{sum(c['verdict'] == NOT_MEASURED for c in claims)} not measured.")
+
+
+def _md_escape(s: str) -> str:
+    return s.replace("|", "\\|")
+
+
+def render_markdown(results: dict, tables: list, claims: list[dict], figures: dict[str, Path],
+                    skipped: dict) -> str:
+    v = results["versions"]
+    out = [f"# excavrl reproduction report: preset `{results['preset']}`", "",
+           f"Git commit `{v.get('git_commit')}`; terrains: training {', '.join(results['terrains']['training'])}; "
+           f"held out {', '.join(results['terrains']['held_out']) or 'none'}. How each number is computed: "
+           "docs/report.md.", "", "## The paper's claims", "", _claim_counts(claims), "",
+           "| # | Claim | Paper | This run | Verdict |", "|---|---|---|---|---|"]
+    out += [f"| {c['id']} | {_md_escape(c['claim'])} | {_md_escape(c['paper'])} | {_md_escape(c['measured'])} | "
+            f"**{c['verdict']}** |" for c in claims]
+    out += [""]
+    for t in tables:
+        out += [t.markdown(), ""]
+    out += ["## Figures", ""]
+    for name, caption in FIGURES.items():
+        if name in figures:
+            out += [f"![{caption}]({FIGURES_DIR}/{name})", "", f"*{caption}*", ""]
+        else:
+            out += [f"*{name}: skipped ({skipped.get(f'figures/{name}', 'not made')}).*", ""]
+    out += ["## Wall time", "", "| stage | time |", "|---|---:|"]
+    out += [f"| {k} | {val} |" for k, val in _wall_rows(results)]
+    out += ["", "## Skipped", ""]
+    out += [f"- `{k}`: {val}" for k, val in skipped.items()] or ["Nothing was skipped."]
+    out += ["", "## Versions", "", "```json", _json_block(results["versions"]), "```", "",
+            "## Configuration", "", "```json", _json_block(results["config"]), "```", ""]
+    return "\n".join(out)
+
+
+_CSS = """body{font-family:system-ui,sans-serif;max-width:1300px;margin:2em auto;padding:0 1em;color:#222}
+table{border-collapse:collapse;margin:0.6em 0;font-size:13px}th,td{border:1px solid #ccc;padding:3px 7px}
+td{text-align:right}td.metric,td.text{text-align:left}tr.first td,tr.first th{border-top:2px solid #888}
+thead th{background:#f2f2f2}.note{font-size:12px;color:#555;margin:0.2em 0}img{max-width:100%}
+.v-holds{background:#dff3df}.v-fails{background:#f8dcdc}.v-none{background:#eee}pre{background:#f7f7f7;
+padding:0.6em;overflow-x:auto;font-size:12px}figure{margin:1.2em 0}figcaption{font-size:13px;color:#444}"""
+
+
+def _verdict_class(v: str) -> str:
+    return "v-holds" if v.startswith("holds") else "v-fails" if v == FAILS else "v-none"
+
+
+def render_html(results: dict, tables: list, claims: list[dict], figures: dict[str, Path], skipped: dict) -> str:
+    """One self-contained page: inline CSS, images as base64 data URIs, no script, no external reference."""
+    e = html.escape
+    v = results["versions"]
+    out = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
+           f"<title>excavrl report: {e(results['preset'])}</title>", f"<style>{_CSS}</style></head><body>",
+           f"<h1>excavrl reproduction report: preset <code>{e(results['preset'])}</code></h1>",
+           f"<p>Git commit <code>{e(str(v.get('git_commit')))}</code>; training terrains "
+           f"{e(', '.join(results['terrains']['training']))}; held out "
+           f"{e(', '.join(results['terrains']['held_out']) or 'none')}.</p>",
+           "<h2>The paper's claims</h2>", f"<p>{e(_claim_counts(claims))}</p>",
+           "<table><thead><tr><th>#</th><th>Claim</th><th>Paper</th><th>This run</th><th>Verdict</th></tr></thead>"
+           "<tbody>"]
+    out += [f'<tr><td>{c["id"]}</td><td class="text">{e(c["claim"])}</td><td class="text">{e(c["paper"])}</td>'
+            f'<td class="text">{e(c["measured"])}</td><td class="text {_verdict_class(c["verdict"])}">'
+            f'<b>{e(c["verdict"])}</b></td></tr>' for c in claims]
+    out += ["</tbody></table>"]
+    out += [t.html() for t in tables]
+    out += ["<h2>Figures</h2>"]
+    for name, caption in FIGURES.items():
+        if name in figures:
+            data = base64.b64encode(Path(figures[name]).read_bytes()).decode("ascii")
+            out.append(f'<figure><img alt="{e(name)}" src="data:image/png;base64,{data}">'
+                       f"<figcaption>{e(caption)}</figcaption></figure>")
+        else:
+            out.append(f"<p class=\"note\">{e(name)}: skipped ({e(skipped.get(f'figures/{name}', 'not made'))}).</p>")
+    out += ["<h2>Wall time</h2>", "<table><tbody>"]
+    out += [f'<tr><td class="text">{e(k)}</td><td>{e(val)}</td></tr>' for k, val in _wall_rows(results)]
+    out += ["</tbody></table>", "<h2>Skipped</h2>"]
+    out += ["<ul>" + "".join(f"<li><code>{e(k)}</code>: {e(val)}</li>" for k, val in skipped.items()) + "</ul>"
+            if skipped else "<p>Nothing was skipped.</p>"]
+    out += ["<h2>Versions</h2>", f"<pre>{e(_json_block(results['versions']))}</pre>",
+            "<h2>Configuration</h2>", f"<pre>{e(_json_block(results['config']))}</pre>", "</body></html>", ""]
+    return "\n".join(out)
+
+
+# ---------------------------------------------------------------- the entry point
+
+def write_report(out_dir: str | Path, *, n_boot: int = N_BOOT, seed: int = BOOT_SEED,
+                 progress: Callable[[str], None] | None = None) -> dict:
+    """Read `<out_dir>/results.json`; write the tables, figures, report.md, report.html and report.json.
+
+    Returns {"files": [paths written, as str], "claims": [evaluate_claims' records],
+    "skipped": {what: why}}. Raises ResultsError (names the bad key) for a malformed
+    results.json; missing inputs only add to "skipped". `progress(message)` is called
+    before each stage (a few seconds in all).
+    """
+    out_dir = Path(out_dir)
+    say = progress or (lambda _msg: None)
+    results = load_results(out_dir)
+    say("cell statistics")
+    stats = all_cell_stats(results["cells"], n_boot=n_boot, seed=seed)
+    skipped: dict[str, str] = {}
+    for t in [*results["terrains"]["training"], *results["terrains"]["held_out"]]:
+        missing = [m for m in results["methods"] if m not in results["cells"].get(t, {})]
+        if missing:
+            skipped[f"cells.{t}"] = f"no trials for {', '.join(missing)}"
+    say("tables")
+    tables = [table2(results, stats), table3(results, stats)]
+    files = [p for t in tables for p in write_table(t, out_dir)]
+    say("figures")
+    figures = _make_figures(results, stats, out_dir, skipped)
+    files += list(figures.values())
+    say("claims")
+    claims = evaluate_claims(results, stats)
+    say("report")
+    files.append(write_atomic(out_dir / "report.json", json.dumps(
+        {"preset": results["preset"], "claims": claims, "skipped": skipped, "stats": stats,
+         "bootstrap": {"n_boot": n_boot, "seed": seed}}, indent=2) + "\n"))
+    files.append(write_atomic(out_dir / "report.md", render_markdown(results, tables, claims, figures, skipped)))
+    files.append(write_atomic(out_dir / "report.html", render_html(results, tables, claims, figures, skipped)))
+    return {"files": [str(p) for p in files], "claims": claims, "skipped": skipped}
+
+
+if __name__ == "__main__":  # python -m excavrl.experiments.report OUT_DIR
+    import sys
+
+    if len(sys.argv) != 2:
+        sys.exit("usage: python -m excavrl.experiments.report OUT_DIR  (the folder holding results.json)")
+    report = write_report(sys.argv[1], progress=lambda m: print(f"report: {m}", file=sys.stderr))
+    for c in report["claims"]:
+        print(f"claim {c['id']}: {c['verdict']}")
+    print("\n".join(report["files"]))
