@@ -77,16 +77,17 @@ def test_gaussian_kl_matches_torch():
 def test_augmented_observations_layout(encoders, episodes):
     s = augment_observations(episodes, encoders, seed=0)
     names = observation_names(encoders)
-    assert len(names) == 9 + 8 + 4 + 1 or len(names) == 9 + TINY.z_traj_dim + TINY.z_demo_dim
+    assert len(names) == 9 + TINY.z_traj_dim + TINY.z_demo_dim
     assert names[:9] == OBS_NAMES and names[9] == "z_t_0" and names[-1] == f"z_demo_{TINY.z_demo_dim - 1}"
     z_traj = encoders.encode_prefixes(episodes)
+    d = 9 + TINY.z_traj_dim
     for ep, si, zt in zip(episodes, s, z_traj, strict=True):
         assert si.shape == (ep.length + 1, len(names)) and si.dtype == np.float32
         np.testing.assert_array_equal(si[:, :9], ep.observations)
-        np.testing.assert_allclose(si[:, 9:17], zt)
-        assert np.all(si[:, 17:] == si[0, 17:])  # z_demo is constant within an episode
+        np.testing.assert_allclose(si[:, 9:d], zt)
+        assert np.all(si[:, d:] == si[0, d:])  # z_demo is constant within an episode
     # z_demo comes from subsets of varying K: episodes of one terrain do not all share one.
-    soft = [si[0, 17:] for ep, si in zip(episodes, s, strict=True) if ep.terrain == "soft"]
+    soft = [si[0, d:] for ep, si in zip(episodes, s, strict=True) if ep.terrain == "soft"]
     assert len({tuple(np.round(z, 6)) for z in soft}) > 1
 
 

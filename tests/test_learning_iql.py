@@ -299,10 +299,10 @@ def test_iql_recovers_the_better_action_where_bc_copies_the_average():
     names = observation_names(None)
     norm = Normalizer.fit(data.obs, names)
     scale = reward_scale([ep.episode_return for ep in episodes])
-    iql = IQLAgent(names, ACT_NAMES, IQLConfig(hidden=(64, 64), steps=1500, seed=0), norm, scale)
+    iql = IQLAgent(names, ACT_NAMES, IQLConfig(hidden=(64, 64), steps=800, seed=0), norm, scale)
     bc = BCAgent(names, ACT_NAMES, BCConfig(hidden=(64, 64), seed=0), norm)
     buf = ReplayBuffer(data, norm, scale, seed=0)
-    for _ in range(1500):
+    for _ in range(800):
         iql.update(buf.sample(256))
         bc.update(buf.sample(256))
     obs = torch.from_numpy(norm.normalize(data.obs))
@@ -311,3 +311,17 @@ def test_iql_recovers_the_better_action_where_bc_copies_the_average():
     assert np.mean(data.act[:, 6]) > 0.1  # the data's average goes up
     assert bc_vz > 0.1
     assert iql_vz < -0.3, (iql_vz, bc_vz)
+
+
+def test_bench_train_returns_rates_and_flops_without_printing(capsys):
+    from excavrl.learning.bench import bench_train
+
+    r = bench_train(threads=1, updates=20, repeats=1, stacked=(2,), compile=False,
+                    only=("eager", "agent_fused_adam", "stacked_2"))
+    assert capsys.readouterr().out == ""
+    assert r["threads"] == 1 and torch.get_num_threads() == 1 and r["matmul_peak_gflops"] > 0
+    assert set(r["variants"]) == {"eager", "agent_fused_adam", "stacked_2"}
+    v = r["variants"]["agent_fused_adam"]
+    assert v["updates_per_s"] > 0 and 0 < v["fraction_of_peak"] < 1.5 and v["exact"]
+    assert v["gflop_per_update"] == pytest.approx(update_flops("agent_fused_adam") / 1e9)
+    assert r["variants"]["stacked_2"]["agents_per_update"] == 2

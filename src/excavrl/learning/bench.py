@@ -13,21 +13,29 @@ from a 45k-transition buffer as in training):
   stacked module (one matmul per layer for both Qs), the target Q computed once, V on
   [s; s'] in one forward, actor and critic in one backward, with each Adam
   implementation; `agent_fused_adam` is what training uses.
-* `agent_compiled`: `IQLAgent.update` under torch.compile (its compile time reported).
+* `agent_compiled`: `IQLAgent.update` with `IQLConfig(compile=True)`: the update under
+  torch.compile (its compile time reported).
+* `agent_bf16_matmul`: `IQLAgent.update` with float32 matmuls computed from
+  bfloat16-rounded inputs (torch.set_float32_matmul_precision("medium"), AMX on this
+  CPU): not the same math (inputs keep 8 mantissa bits), reported for comparison only.
 * `stacked_<E>`: E independent agents (seeds) in one update, every network of every
   agent stacked into batched matmuls; `updates_per_s` counts agent-updates (E per step).
+  Each member's update is exactly a single agent's (tested).
 
 Achieved GFLOP/s counts the forward and backward matmuls analytically (2 B in out per
 dense layer forward, the same for the weight gradient and again for the input gradient
 of every layer but the first); the machine's peak is a large float32 matmul timed in
 the same run with the same thread count. Each variant is timed in several short
 windows interleaved with the others; the best window is reported (the least disturbed
-by other processes) with the median beside it.
+by other processes) with the median beside it, and the rate per CPU-second of this
+process (with one thread, nearly independent of other processes taking turns on the
+cores). The load average before and after is in the result.
 """
 
 from __future__ import annotations
 
 import copy
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -228,32 +236,51 @@ def _buffer(seed: int, n: int = 45_000) -> ReplayBuffer:
     return ReplayBuffer(t, Normalizer.identity([f"s{i}" for i in range(OBS_DIM)]), 1.0, seed=seed)
 
 
-def _agent(adam: str, seed: int = 0) -> IQLAgent:
+def _agent(adam: str, seed: int = 0, compile: bool = False) -> IQLAgent:
     names = [f"s{i}" for i in range(OBS_DIM)]
-    cfg = IQLConfig(adam=adam, seed=seed, steps=1_000_000)
+    cfg = IQLConfig(adam=adam, seed=seed, steps=1_000_000, compile=compile)
     return IQLAgent(names, [f"a{i}" for i in range(ACT_DIM)], cfg, Normalizer.identity(names))
 
 
-def _time(step: Callable[[], None], updates: int) -> float:
-    t = time.perf_counter()
+def _time(step: Callable[[], None], updates: int) -> tuple[float, float]:
+    """(updates per wall-clock second, updates per CPU-second of this process)."""
+    w, c = time.perf_counter(), time.process_time()
     for _ in range(updates):
         step()
-    return updates / (time.perf_counter() - t)
+    return updates / (time.perf_counter() - w), updates / max(time.process_time() - c, 1e-9)
 
 
-def bench_train(threads: int = 2, updates: int = 200, repeats: int = 5, stacked: tuple[int, ...] = (4,),
-                compile: bool = True, seed: int = 0) -> dict:
+class _Bf16Matmul:
+    """Float32 matmuls computed from bfloat16-rounded inputs (AMX), for the enclosed steps only."""
+
+    def __init__(self, step: Callable[[], None]):
+        self.step = step
+
+    def __call__(self) -> None:
+        previous = torch.get_float32_matmul_precision()
+        torch.set_float32_matmul_precision("medium")
+        try:
+            self.step()
+        finally:
+            torch.set_float32_matmul_precision(previous)
+
+
+def bench_train(threads: int = 2, updates: int = 200, repeats: int = 5, stacked: tuple[int, ...] = (4, 8),
+                compile: bool = True, seed: int = 0, only: tuple[str, ...] | None = None) -> dict:
     """Measure every variant; returns a dict (prints nothing). Restores the thread count after.
 
     `updates` per timing window, `repeats` windows per variant (interleaved), E in
     `stacked` for the several-agents-per-update variant, `compile` adds torch.compile
-    (20-60 s of compilation on 2 cores).
+    (10-90 s of compilation on 2 cores), `only` keeps just the named variants.
     """
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(threads)
+    load_before = os.getloadavg()
     try:
         buffer = _buffer(seed)
         steps: dict[str, Callable[[], None]] = {}
+        agents_per_step: dict[str, int] = {}
+        exact: dict[str, bool] = {}
         compile_s = None
         for name, adam in (("eager", "for-loop"), ("eager_foreach_adam", "foreach"), ("eager_fused_adam", "fused")):
             ref = ReferenceIQL(_agent("fused", seed), adam=adam)
@@ -262,55 +289,77 @@ def bench_train(threads: int = 2, updates: int = 200, repeats: int = 5, stacked:
                            ("agent_fused_adam", "fused")):
             agent = _agent(adam, seed)
             steps[name] = lambda agent=agent: agent.update(buffer.sample(BATCH))
+        compile_error = None
         if compile:
-            agent = _agent("fused", seed)
-            update = torch.compile(agent.update)
+            agent = _agent("fused", seed, compile=True)
+            update = agent.update
             t = time.perf_counter()
-            for _ in range(3):
-                update(buffer.sample(BATCH))
-            compile_s = time.perf_counter() - t
-            steps["agent_compiled"] = lambda: update(buffer.sample(BATCH))
+            try:
+                for _ in range(3):
+                    update(buffer.sample(BATCH))
+            except Exception as exc:  # no C++ toolchain, an unsupported op: report, do not fail the bench
+                compile_error = f"{type(exc).__name__}: {exc}"[:300]
+            else:
+                compile_s = time.perf_counter() - t
+                steps["agent_compiled"] = lambda: update(buffer.sample(BATCH))
+        agent = _agent("fused", seed)
+        steps["agent_bf16_matmul"] = _Bf16Matmul(lambda: agent.update(buffer.sample(BATCH)))
         for e in stacked:
             ens = StackedIQL(e, OBS_DIM, ACT_DIM, IQLConfig(seed=seed))
 
             def stacked_step(ens=ens, e=e) -> None:
                 idx = torch.randint(len(buffer), (e * BATCH,), generator=buffer.generator)
-                rows = buffer.data.index_select(0, idx).view(e, BATCH, -1)
-                b = buffer.split(rows.view(e * BATCH, -1))
+                b = buffer.split(buffer.data.index_select(0, idx))
                 ens.update(*(x.reshape(e, BATCH, *x.shape[1:]) for x in b))
 
             steps[f"stacked_{e}"] = stacked_step
+            agents_per_step[f"stacked_{e}"] = e
+        if only is not None:
+            unknown = sorted(set(only) - set(steps))
+            if unknown:
+                raise ValueError(f"bench_train: unknown variant(s) {', '.join(unknown)}; valid: {', '.join(steps)}.")
+            steps = {name: step for name, step in steps.items() if name in only}
+        for name in steps:
+            exact[name] = name != "agent_bf16_matmul"
+            agents_per_step.setdefault(name, 1)
         for step in steps.values():  # warm-up: allocator, first-call paths
             for _ in range(10):
                 step()
-        rates: dict[str, list[float]] = {name: [] for name in steps}
+        wall: dict[str, list[float]] = {name: [] for name in steps}
+        cpu: dict[str, list[float]] = {name: [] for name in steps}
         peaks = []
         for _ in range(repeats):
             peaks.append(matmul_peak_gflops())
             for name, step in steps.items():
-                e = int(name.split("_")[1]) if name.startswith("stacked_") else 1
-                rates[name].append(e * _time(step, max(20, updates // e)))
+                e = agents_per_step[name]
+                w, c = _time(step, max(20, updates // e))
+                wall[name].append(e * w)
+                cpu[name].append(e * c)
         peak = max(peaks)
         variants = {}
-        for name, r in rates.items():
-            e = int(name.split("_")[1]) if name.startswith("stacked_") else 1
+        for name in steps:
+            e = agents_per_step[name]
             flops = update_flops(name)
-            best = max(r)
+            best = max(wall[name])
             variants[name] = {
-                "updates_per_s": best, "updates_per_s_median": statistics.median(r),
-                "gflop_per_update": flops / 1e9, "gflops": best * flops / 1e9,
-                "fraction_of_peak": best * flops / 1e9 / peak, "agents_per_update": e,
+                "updates_per_s": best, "updates_per_s_median": statistics.median(wall[name]),
+                "updates_per_cpu_s": max(cpu[name]), "gflop_per_update": flops / 1e9,
+                "gflops": best * flops / 1e9, "fraction_of_peak": best * flops / 1e9 / peak,
+                "agents_per_update": e, "exact": exact[name],
             }
         if compile_s is not None:
             variants["agent_compiled"]["compile_s"] = compile_s
-        fastest_single = max((n for n in variants if not n.startswith("stacked_")),
-                             key=lambda n: variants[n]["updates_per_s"])
+        single = [n for n in variants if variants[n]["agents_per_update"] == 1 and variants[n]["exact"]] or [None]
         return {
             "threads": threads, "batch_size": BATCH, "obs_dim": OBS_DIM, "act_dim": ACT_DIM, "hidden": [256, 256],
             "updates_per_window": updates, "windows": repeats,
             "matmul_peak_gflops": peak, "matmul_peak_gflops_median": statistics.median(peaks),
-            "variants": variants, "fastest_single_agent": fastest_single, "training_uses": "agent_fused_adam",
-            "torch": torch.__version__,
+            "variants": variants,
+            "fastest_exact_single_agent": max(single, key=lambda n: variants[n]["updates_per_s"] if n else 0),
+            "fastest": max(variants, key=lambda n: variants[n]["updates_per_s"]),
+            "training_uses": "agent_fused_adam", "compile_error": compile_error,
+            "load_average_before": list(load_before), "load_average_after": list(os.getloadavg()),
+            "cpu_count": os.cpu_count(), "torch": torch.__version__,
         }
     finally:
         torch.set_num_threads(previous_threads)

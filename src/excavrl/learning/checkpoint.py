@@ -20,16 +20,17 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import re
 import shutil
-import tempfile
+import uuid
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import torch
 from safetensors.torch import load_file, save_file
+
+from ..runtime import provenance
 
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
@@ -42,8 +43,9 @@ class CheckpointError(ValueError):
 
 
 def versions() -> dict:
-    out = {"python": platform.python_version()}
-    for pkg in ("excavrl", "torch", "safetensors", "numpy"):
+    """The project's provenance versions plus the learning stack's."""
+    out = provenance.versions()
+    for pkg in ("torch", "safetensors"):
         try:
             out[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
@@ -128,7 +130,8 @@ def write_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor], meta: d
     if bad:
         raise CheckpointError(f"{path}: refusing to write non-finite tensors ({', '.join(bad[:5])}).")
     meta = {"format_version": FORMAT_VERSION, **meta, "versions": versions()}
-    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
+    tmp.mkdir()  # normal permissions (the umask applies; mkdtemp's 0700 would survive the rename)
     try:
         save_file(tensors, str(tmp / WEIGHTS_FILE))
         with open(tmp / META_FILE, "w") as f:

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import csv
+import io
 import math
 from pathlib import Path
+
+from ..runtime.provenance import write_atomic
 
 
 class CurveLog:
@@ -28,16 +31,15 @@ class CurveLog:
             self.path.unlink()
 
     def _rewrite(self, rows: list[dict]) -> None:
-        tmp = self.path.with_suffix(self.path.suffix + ".tmp")
-        with open(tmp, "w", newline="") as f:
-            if self.columns:
-                w = csv.DictWriter(f, fieldnames=self.columns)
-                w.writeheader()
-                w.writerows(rows)
-        tmp.replace(self.path)
+        buf = io.StringIO(newline="")
+        if self.columns:
+            w = csv.DictWriter(buf, fieldnames=self.columns)
+            w.writeheader()
+            w.writerows(rows)
+        write_atomic(self.path, buf.getvalue())
 
     def write(self, step: int, values: dict[str, float]) -> None:
-        row = {"step": step, **{k: float(v) for k, v in values.items()}}
+        row = {"step": step, **{k: v if isinstance(v, int) else float(v) for k, v in values.items()}}
         new = self.columns is None
         if new:
             self.columns = list(row)
@@ -83,7 +85,7 @@ def plot_curves(csv_path: str | Path, png_path: str | Path, title: str = "") -> 
         ax.axis("off")
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.06, top=0.9 if title else 0.95, hspace=0.55, wspace=0.35)
     png_path = Path(png_path)
     fig.savefig(png_path, dpi=110)
     plt.close(fig)

@@ -14,8 +14,8 @@ unit variance, i.e. a squared error summed over the 9 channels and averaged over
 (BOReL/VariBAD decode the transition the same way). A one-step prediction makes the
 latent carry what the current context does not show: how this terrain and this bed
 answer an action (resistance, where the rocks are). For the demo VAE the decoded
-trajectory is another demo of the same terrain than the encoded ones, so z_demo must
-describe the terrain, not one episode.
+trajectory is a demo of the same terrain drawn independently of the encoded ones
+(usually another one), so z_demo must describe the terrain, not one episode.
 
 Loss per VAE: reconstruction + beta_KL(step) * KL(q || N(0, I)), beta_KL rising linearly
 from 0 over `kl_warmup_steps` (against posterior collapse) to `kl_weight` (0.1, PEARL's
@@ -293,7 +293,7 @@ def demo_vae_loss(vae: DemoVAE, demos: PaddedEpisodes, sets: ContextSets, kl_wei
                   generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
     """Per context set: z ~ prod_k q(z | demo_k); the target demo's transitions decoded from z:
     mean over its steps of ||c_t+1 - dec(z, c_t, a_t)||^2, + kl_weight * KL(prod || N(0, I))."""
-    used = torch.unique(torch.cat([sets.members[sets.mask > 0], sets.targets]))
+    used = torch.unique(sets.members[sets.mask > 0])
     where = torch.zeros(len(demos.lengths), dtype=torch.long)
     where[used] = torch.arange(len(used))
     encoded = demos.select(used)

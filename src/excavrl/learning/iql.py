@@ -66,6 +66,9 @@ class IQLConfig:
     actor_schedule: Literal["cosine", "constant"] = "cosine"  # offline actor LR schedule
     reward_scaling: Literal["trajectory_range", "none"] = "trajectory_range"  # 1000 / return range, or 1
     adam: Literal["fused", "foreach", "for-loop"] = "fused"  # torch.optim.Adam implementation (same math)
+    # torch.compile the update (same math, fused kernels): ~15% more updates/s in bench_train,
+    # after 10-90 s of compilation; needs a C++ compiler at run time.
+    compile: bool = False
     seed: int = 0  # network initialisation and batch sampling
     log_every: int = 1000  # updates between CSV rows
     checkpoint_every: int = 10_000  # updates between checkpoints (0: only at the end)
@@ -88,6 +91,7 @@ class IQLConfig:
             "reward_scaling": (self.reward_scaling in ("trajectory_range", "none"),
                                "'trajectory_range' or 'none'"),
             "adam": (self.adam in ("fused", "foreach", "for-loop"), "'fused', 'foreach' or 'for-loop'"),
+            "compile": (isinstance(self.compile, bool), "True or False"),
             "seed": (self.seed >= 0, ">= 0"),
             "log_every": (self.log_every >= 1, ">= 1"),
             "checkpoint_every": (self.checkpoint_every >= 0, ">= 0 (0: only at the end)"),
@@ -235,6 +239,7 @@ class IQLAgent:
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.target_critic.parameters())
         self._set_actor_lr(self.actor_schedule.lr(0))
+        self._update = torch.compile(self._update_eager) if cfg.compile else self._update_eager
 
     # -- learning rates ---------------------------------------------------------------
 
@@ -259,10 +264,19 @@ class IQLAgent:
     def update(self, batch: Batch, stats: bool = False) -> dict[str, torch.Tensor]:
         """One IQL step (V, then actor and Q, then Polyak). Returns the losses (tensors) and,
         with `stats`, the batch means logged in training curves."""
-        cfg = self.cfg
         if self.actor_lr != self._last_actor_lr:
             raise ActorLRGuard(f"The actor LR is {self.actor_lr}, but its schedule last set {self._last_actor_lr}: "
                                "change it through IQLAgent.start_finetuning(actor_lr=...), not the optimiser.")
+        info = self._update(batch, stats)
+        if stats:  # outside the compiled update: a Python float read there would be a guard that changes every step
+            info["actor_lr"] = torch.tensor(self.actor_lr)
+        self.step += 1
+        self.schedule_step += 1
+        self._set_actor_lr(self.actor_schedule.lr(self.schedule_step))
+        return info
+
+    def _update_eager(self, batch: Batch, stats: bool) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
         with torch.no_grad():
             q_target = self.target_critic(batch.obs, batch.act).min(-2).values
         # 1. V toward the target critics.
@@ -298,11 +312,7 @@ class IQLAgent:
                 "weight_mean": weights.mean(), "weight_max": weights.max(),
                 "weight_clipped_frac": (weights >= cfg.adv_weight_clip).float().mean(),
                 "log_std_mean": self.actor.clipped_log_std().detach().mean(),
-                "actor_lr": torch.tensor(self.actor_lr),
             })
-        self.step += 1
-        self.schedule_step += 1
-        self._set_actor_lr(self.actor_schedule.lr(self.schedule_step))
         return info
 
     # -- acting -----------------------------------------------------------------------

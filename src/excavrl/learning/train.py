@@ -10,17 +10,18 @@ must use the same.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
 from ..data.episodes import ACT_DIM, OBS_DIM, OBS_NAMES, Episode
 from ..primitives import PARAMETER_NAMES
+from ..runtime.provenance import write_json_atomic
 from . import checkpoint as ckpt
 from .bc import BCAgent, BCConfig
 from .configs import from_json, to_json, validate
@@ -97,20 +98,15 @@ def run_loop(step_fn: Callable[[bool], dict[str, torch.Tensor]], start: int, sto
 def _write_config(out_dir: Path, config: dict, resume: bool) -> None:
     """config.json beside the results; a resumed run must have been started with the same."""
     path = out_dir / "config.json"
+    config = json.loads(json.dumps(config))  # as JSON holds it (tuples -> lists)
     if resume and path.exists():
-        with open(path) as f:
-            old = json.load(f)
-        if old != json.loads(json.dumps(config)):
-            diff = sorted(k for k in set(old) | set(config) if old.get(k) != json.loads(json.dumps(config)).get(k))
+        old = json.loads(path.read_text())
+        if old != config:
+            diff = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k))
             raise ValueError(f"{out_dir}: this run was started with a different configuration (differs in "
                              f"{', '.join(diff)}); use a new out_dir or resume=False to start over.")
         return
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(config, f, indent=2)
-        f.write("\n")
-    tmp.replace(path)
+    write_json_atomic(path, config)
 
 
 def _clear_run(out_dir: Path) -> None:
@@ -120,9 +116,15 @@ def _clear_run(out_dir: Path) -> None:
 
 
 def _episode_summary(episodes: Sequence[Episode]) -> dict:
+    """Counts, and a fingerprint of every observation, action and reward (in order)."""
+    h = hashlib.sha256()
+    for ep in episodes:
+        for a in (ep.observations, ep.actions, ep.rewards, ep.terminations):
+            h.update(np.ascontiguousarray(a).tobytes())
+        h.update(f"{ep.terrain}/{ep.source}/{ep.seed}".encode())
     return {"episodes": len(episodes), "transitions": int(sum(ep.length for ep in episodes)),
             "terrains": sorted({ep.terrain for ep in episodes}),
-            "sources": sorted({ep.source for ep in episodes})}
+            "sources": sorted({ep.source for ep in episodes}), "fingerprint": h.hexdigest()[:16]}
 
 
 # --- encoders ---------------------------------------------------------------------------------
@@ -164,7 +166,7 @@ def load_encoders(path: str | Path) -> ContextEncoders:
     return encoders_from(tensors, meta["encoders"], str(path))
 
 
-def train_encoders(episodes: Sequence[Episode], out_dir: str | Path, cfg: EncoderConfig = EncoderConfig(),
+def train_encoders(episodes: Sequence[Episode], out_dir: str | Path, cfg: EncoderConfig | None = None,
                    resume: bool = True, progress: bool = False) -> ContextEncoders:
     """Train both sequence VAEs (one step of each per loop step) and freeze them.
 
@@ -173,6 +175,7 @@ def train_encoders(episodes: Sequence[Episode], out_dir: str | Path, cfg: Encode
     folder `load_encoders` and the policy trainers take), diagnostics.json and
     z_demo_pca.png.
     """
+    cfg = cfg or EncoderConfig()
     out_dir = Path(out_dir)
     episodes = list(episodes)
     if not episodes:
@@ -240,10 +243,8 @@ def train_encoders(episodes: Sequence[Episode], out_dir: str | Path, cfg: Encode
     ckpt.write_checkpoint(out_dir / "encoders", _encoder_tensors(enc),
                           {"algo": "encoders", "step": cfg.steps, "encoders": _encoder_meta(enc), "config": config})
     plot_curves(out_dir / "curves.csv", out_dir / "curves.png", "encoders")
-    diag = encoder_diagnostics(enc, episodes, out_dir, seed=cfg.seed, k=cfg.max_demos)
-    with open(out_dir / "diagnostics.json", "w") as f:
-        json.dump(diag, f, indent=2)
-        f.write("\n")
+    write_json_atomic(out_dir / "diagnostics.json",
+                      encoder_diagnostics(enc, episodes, out_dir, seed=cfg.seed, k=cfg.max_demos))
     return enc
 
 
@@ -254,9 +255,9 @@ def _z_demo_by_terrain(encoders: ContextEncoders | None, episodes: Sequence[Epis
     if encoders is None:
         return {}
     pool = DemoPool(episodes, encoders.cfg.demo_sources)
-    rng = np.random.default_rng(seed)
     out = {}
     for terrain in sorted(pool.by_terrain):
+        rng = np.random.default_rng([seed, *terrain.encode()])  # each terrain's draw independent of the others
         idx = pool.subset(terrain, k, rng)
         demos = [pool.episodes[i] for i in idx]
         out[terrain] = {"z_demo": encoders.z_demo(demos).tolist(), "demo_seeds": [int(d.seed) for d in demos]}
@@ -372,7 +373,7 @@ def _train_policy(algo: str, episodes: Sequence[Episode], out_dir: str | Path, c
     return agent
 
 
-def train_iql(episodes: Sequence[Episode], out_dir: str | Path, cfg: IQLConfig = IQLConfig(),
+def train_iql(episodes: Sequence[Episode], out_dir: str | Path, cfg: IQLConfig | None = None,
               encoders: ContextEncoders | None = None, resume: bool = True, progress: bool = False) -> IQLAgent:
     """Offline IQL on s = (c_t, z_t, z_demo) (s = c without encoders).
 
@@ -380,13 +381,13 @@ def train_iql(episodes: Sequence[Episode], out_dir: str | Path, cfg: IQLConfig =
     newest two; each a complete policy: actor, V, Q, target Q, optimisers, sampler RNG,
     the frozen encoders, normalisation and the per-terrain test-time z_demo).
     """
-    return _train_policy("iql", episodes, out_dir, cfg, encoders, resume, progress)
+    return _train_policy("iql", episodes, out_dir, cfg or IQLConfig(), encoders, resume, progress)
 
 
-def train_bc(episodes: Sequence[Episode], out_dir: str | Path, cfg: BCConfig = BCConfig(),
+def train_bc(episodes: Sequence[Episode], out_dir: str | Path, cfg: BCConfig | None = None,
              encoders: ContextEncoders | None = None, resume: bool = True, progress: bool = False) -> BCAgent:
     """Behavioural cloning on the same inputs as IQL; writes what `train_iql` writes."""
-    return _train_policy("bc", episodes, out_dir, cfg, encoders, resume, progress)
+    return _train_policy("bc", episodes, out_dir, cfg or BCConfig(), encoders, resume, progress)
 
 
 # --- online fine-tuning -------------------------------------------------------------------------
@@ -422,7 +423,7 @@ class FinetuneResult:
 
 
 def finetune(agent: IQLAgent, collect: Callable[[Policy, int], list[Episode]], episodes: Sequence[Episode],
-             terrain: str, out_dir: str | Path, cfg: FinetuneConfig = FinetuneConfig(),
+             terrain: str, out_dir: str | Path, cfg: FinetuneConfig | None = None,
              encoders: ContextEncoders | None = None, progress: bool = False) -> FinetuneResult:
     """Continue IQL online: each round, collect episodes with the current policy, append them, update.
 
@@ -433,6 +434,7 @@ def finetune(agent: IQLAgent, collect: Callable[[Policy, int], list[Episode]], e
     constant (`FinetuneConfig.actor_lr`). Writes into `out_dir`: config.json,
     curves.csv/png, rounds.csv (one row per round) and checkpoints/step_<N>/.
     """
+    cfg = cfg or FinetuneConfig()
     if not isinstance(agent, IQLAgent):
         raise TypeError(f"finetune: expected an IQLAgent, got {type(agent).__name__}.")
     out_dir = Path(out_dir)
@@ -553,23 +555,26 @@ class Policy:
 
 
 def load_policy(path: str | Path, terrain: str | None = None, demos: Sequence[Episode] | None = None,
-                stochastic: bool = False) -> Policy:
+                z_demo: np.ndarray | None = None, stochastic: bool = False) -> Policy:
     """A `Policy` from a checkpoint (or a run folder: its newest checkpoint).
 
-    z_demo: from `demos` (e.g. 10 scripted episodes of an unseen terrain) when given,
-    else the one recorded for `terrain` at training time. Checkpoints without encoders
-    need neither.
+    z_demo, first that applies: `z_demo` itself; the product over `demos` (e.g. 10
+    scripted episodes of an unseen terrain); the one recorded for `terrain` at training
+    time; the recorded one when the checkpoint knows a single terrain. Checkpoints
+    without encoders need none.
     """
     agent, encoders, meta = load_agent(path)
-    z_demo = None
-    if encoders is not None:
-        if demos:
-            z_demo = encoders.z_demo(list(demos)[: encoders.cfg.max_demos])
-        else:
-            table = meta.get("z_demo_by_terrain") or {}
-            if terrain not in table or table[terrain].get("z_demo") is None:
-                raise ValueError(f"load_policy: terrain={terrain!r} has no recorded z_demo in {meta['path']}; "
-                                 f"recorded: {', '.join(sorted(table)) or 'none'}. Pass demos=[...] (scripted "
-                                 "episodes of that terrain) instead.")
-            z_demo = np.asarray(table[terrain]["z_demo"], np.float32)
-    return Policy(agent, encoders, z_demo, stochastic=stochastic)
+    if encoders is None:
+        return Policy(agent, None, None, stochastic=stochastic)
+    if z_demo is None and demos:
+        z_demo = encoders.z_demo(list(demos)[: encoders.cfg.max_demos])
+    if z_demo is None:
+        table = {t: v["z_demo"] for t, v in (meta.get("z_demo_by_terrain") or {}).items() if v.get("z_demo")}
+        if terrain is None and len(table) == 1:
+            terrain = next(iter(table))
+        if terrain not in table:
+            raise ValueError(f"load_policy: terrain={terrain!r} has no recorded z_demo in {meta['path']}; "
+                             f"recorded: {', '.join(sorted(table)) or 'none'}. Pass terrain=..., z_demo=... or "
+                             "demos=[...] (scripted episodes of the terrain).")
+        z_demo = table[terrain]
+    return Policy(agent, encoders, np.asarray(z_demo, np.float32), stochastic=stochastic)

@@ -73,7 +73,9 @@ register(TerrainSpec(
     description="Angular crushed marble (random convex hulls), heavy, rough",
     model="particles",
     shape="hull",
-    size_range_m=(0.030, 0.040),  # coarse-grained x ~2 from 10-25 mm
+    # Coarse-grained x ~2.6 from 10-25 mm: at 30-40 mm the active zone held ~270 hulls and
+    # 1700 contacts (0.06x real time, measured); 38-48 mm halves both.
+    size_range_m=(0.038, 0.048),
     aspect_range=(0.65, 0.9),
     flatness_range=(0.55, 0.8),
     irregularity=0.3,
@@ -83,6 +85,7 @@ register(TerrainSpec(
     solref_timeconst_s=0.008,  # hull piles: 4 ms blew up a still bed at 1 ms steps
     physical_size_range_m=(0.010, 0.025),
     sources="Density: calcite 2710 kg/m^3; friction: crushed limestone 0.6-0.8.",
+    spec_version=2,  # v2: 38-48 mm (was 30-40 mm)
 ))
 
 register(TerrainSpec(

@@ -1,0 +1,143 @@
+"""Training entry points end to end on tiny synthetic data: BC, policies, fine-tuning."""
+
+import csv
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from excavrl.learning import (
+    BCConfig,
+    EncoderConfig,
+    FinetuneConfig,
+    IQLConfig,
+    Policy,
+    finetune,
+    load_agent,
+    load_policy,
+    train_bc,
+    train_encoders,
+    train_iql,
+)
+from excavrl.learning.synthetic import synthetic_episodes
+from excavrl.learning.transitions import augment_observations
+
+torch.set_num_threads(1)
+IQL = IQLConfig(hidden=(16, 16), batch_size=32, steps=20, log_every=5, checkpoint_every=10)
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    return synthetic_episodes(4, ("soft", "hard"), length=15, seed=3)
+
+
+@pytest.fixture(scope="module")
+def encoders(episodes, tmp_path_factory):
+    cfg = EncoderConfig(hidden=16, decoder_hidden=(16,), steps=4, batch_size=4, max_demos=3, log_every=2,
+                        checkpoint_every=0)
+    return train_encoders(episodes, tmp_path_factory.mktemp("enc"), cfg)
+
+
+@pytest.fixture(scope="module")
+def iql_run(episodes, encoders, tmp_path_factory):
+    out = tmp_path_factory.mktemp("iql")
+    return train_iql(episodes, out, IQL, encoders=encoders), out
+
+
+def test_train_bc_writes_curves_and_a_loadable_policy(tmp_path, episodes, encoders):
+    agent = train_bc(episodes, tmp_path, BCConfig(hidden=(16, 16), batch_size=32, steps=10, log_every=5,
+                                                   checkpoint_every=5), encoders=encoders)
+    for name in ("config.json", "curves.csv", "curves.png"):
+        assert (tmp_path / name).exists()
+    with open(tmp_path / "curves.csv") as f:
+        assert [r["step"] for r in csv.DictReader(f)] == ["5", "10"]
+    policy = load_policy(tmp_path, terrain="hard")
+    assert policy.name == "bc" and agent.step == 10
+    policy.reset(np.random.default_rng(0))
+    a = policy.act(episodes[0].observations[0])
+    assert a.dtype == np.float32 and a.shape == (8,) and np.all(np.abs(a) <= 1)
+
+
+def test_policy_matches_the_training_observations(iql_run, episodes):
+    agent, out = iql_run
+    policy = load_policy(out, terrain="soft")
+    assert policy.raw_velocity is False and policy.name == "iql"
+    ep = episodes[0]
+    s_train = augment_observations([ep], policy.encoders, seed=0)[0]
+    for rep in range(2):  # reset() starts the trajectory encoder afresh
+        policy.reset(np.random.default_rng(rep))
+        s_run = np.stack([policy.observation(c) for c in ep.observations])
+        np.testing.assert_allclose(s_run[:, :-5], s_train[:, :-5], atol=1e-6)  # c_t and z_t
+        assert np.all(s_run[:, -5:] == policy.z_demo)
+    policy.reset(np.random.default_rng(0))
+    acts = np.stack([policy.act(c) for c in ep.observations])
+    norm = torch.from_numpy(agent.obs_norm.normalize(s_run))
+    np.testing.assert_allclose(acts, agent.act(norm).numpy(), atol=1e-6)  # deterministic: the actor mean
+
+
+def test_load_policy_needs_a_known_terrain_or_demos(iql_run, episodes):
+    _, out = iql_run
+    with pytest.raises(ValueError, match="no recorded z_demo.*hard, soft"):
+        load_policy(out, terrain="fragmented_rocks")
+    with pytest.raises(ValueError, match="no recorded z_demo"):
+        load_policy(out)  # two terrains recorded: which one?
+    policy = load_policy(out, demos=[ep for ep in episodes if ep.terrain == "hard"])
+    assert policy.z_demo.shape == (5,)
+    given = np.arange(5, dtype=np.float32)
+    np.testing.assert_array_equal(load_policy(out, z_demo=given).z_demo, given)
+
+
+def test_stochastic_policy_samples_within_bounds_and_reproducibly(iql_run, episodes):
+    _, out = iql_run
+    policy = load_policy(out, terrain="soft", stochastic=True)
+    obs = episodes[0].observations[0]
+    policy.reset(np.random.default_rng(1))
+    a1 = policy.act(obs)
+    policy.reset(np.random.default_rng(1))
+    a2 = policy.act(obs)
+    np.testing.assert_array_equal(a1, a2)
+    assert np.all(np.abs(a1) <= 1) and not np.allclose(a1, load_policy(out, terrain="soft").act(obs))
+
+
+def test_finetune_appends_episodes_and_trains_with_a_constant_actor_lr(iql_run, episodes, tmp_path):
+    offline_agent, out = iql_run
+    agent, encoders, _ = load_agent(out)
+    assert agent.actor_lr == pytest.approx(0.0)  # the offline cosine ended
+    seen = []
+
+    def collect(policy: Policy, n: int):
+        new = synthetic_episodes(n, ("soft",), length=10, seed=100 + len(seen), source="scripted")
+        new = [dataclasses.replace(ep, source="policy") for ep in new]
+        for ep in new:
+            policy.reset(np.random.default_rng(0))
+            for c in ep.observations[:-1]:
+                a = policy.act(c)
+                assert a.shape == (8,) and np.all(np.abs(a) <= 1)
+        seen.extend(new)
+        return new
+
+    cfg = FinetuneConfig(rounds=2, episodes_per_round=1, log_every=5)
+    res = finetune(agent, collect, episodes, "soft", tmp_path, cfg, encoders=encoders)
+    n_new = sum(ep.length for ep in seen)
+    assert res.episodes == seen and len(seen) == 2
+    assert res.agent.step == IQL.steps + n_new
+    assert res.agent.phase == "finetune" and res.agent.actor_lr == pytest.approx(3e-4)
+    with open(tmp_path / "rounds.csv") as f:
+        rounds = list(csv.DictReader(f))
+    assert [float(r["actor_lr"]) for r in rounds] == pytest.approx([3e-4, 3e-4])
+    assert int(rounds[-1]["transitions"]) == sum(ep.length for ep in episodes) + n_new
+    with open(tmp_path / "curves.csv") as f:
+        lrs = [float(r["actor_lr"]) for r in csv.DictReader(f)]
+    assert lrs and all(lr == pytest.approx(3e-4) for lr in lrs)
+    reloaded, _, meta = load_agent(res.checkpoint)
+    assert reloaded.phase == "finetune" and reloaded.step == res.agent.step
+    np.testing.assert_allclose(load_policy(res.checkpoint).z_demo, load_policy(out, terrain="soft").z_demo)
+    with pytest.raises(ValueError, match="already holds checkpoints"):
+        finetune(agent, collect, episodes, "soft", tmp_path, cfg, encoders=encoders)
+
+
+def test_policy_observation_shape_is_checked(iql_run):
+    _, out = iql_run
+    with pytest.raises(ValueError, match=r"observation has shape \(22,\), expected \(9,\)"):
+        load_policy(out, terrain="soft").act(np.zeros(22, np.float32))
