@@ -318,5 +318,208 @@ def data_check_extraction(
         console.print(f"wrote {json_path}")
 
 
+@app.command()
+def reproduce(
+    preset: Annotated[str, typer.Option(help="quick (minutes) | paper (full scale) | tiny (CI)")] = "quick",
+    out: Annotated[str, typer.Option(help="Output folder (resumes a run of the same config).")] = "runs/quick",
+    workers: Annotated[int, typer.Option(help="Worker processes for simulation (default: CPU cores).")] = 0,
+) -> None:
+    """Reproduce the paper in simulation: datasets, encoders, BC/IQL, fine-tuning, evaluation, report."""
+    from pathlib import Path
+
+    from .experiments.reproduce import Pipeline
+    from .experiments.reproduce import preset as get_preset
+    from .runtime.parallel import default_workers
+
+    try:
+        cfg = get_preset(preset)
+    except ValueError as exc:
+        _fail(exc)
+    _torch_threads()
+    pipe = Pipeline(cfg, Path(out), workers or default_workers(), log=console.print)
+    try:
+        report = pipe.run()
+    except (ValueError, OSError) as exc:
+        _fail(exc)
+    table = Table(title=f"claims ({preset} preset)")
+    for c in ("claim", "measured", "verdict"):
+        table.add_column(c)
+    for c in report["claims"]:
+        table.add_row(c["claim"], c["measured"], c["verdict"])
+    console.print(table)
+    console.print(f"wall time {pipe.wall.get('total', 0):.0f} s; report: {Path(out) / 'report.html'}")
+
+
+def _torch_threads() -> None:
+    """Training runs alone (simulation workers are idle then): two threads on this 2-core machine."""
+    import os
+
+    import torch
+
+    torch.set_num_threads(int(os.environ.get("EXCAVRL_TORCH_THREADS", min(2, os.cpu_count() or 1))))
+
+
+def _episodes(terrain: str, data_dir: str | None, sources: str) -> list:
+    from .data.store import staged_episodes
+    from .terrains import TRAINING_TERRAINS
+
+    names = list(TRAINING_TERRAINS) if terrain == "all" else _terrain_list(terrain)
+    eps = [ep for t in names for s in sources.split(",") for ep in staged_episodes(_data_dir(data_dir), t, s)]
+    if not eps:
+        raise ValueError(f"No {sources} episodes of {terrain} in {_data_dir(data_dir).root}; "
+                         "run `excavrl collect` first.")
+    return eps
+
+
+@app.command("train-encoders")
+def train_encoders_cmd(
+    out: Annotated[str, typer.Option(help="Run folder (resumes).")],
+    terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all' (training terrains).")] = "all",
+    steps: Annotated[int, typer.Option(help="Gradient steps of each VAE.")] = 2000,
+    data_dir: Annotated[str | None, typer.Option(help="Data folder (default: user data folder).")] = None,
+) -> None:
+    """Train the two LSTM auto-encoders (z_t, z_demo), then freeze them."""
+    from .learning import EncoderConfig, train_encoders
+
+    _torch_threads()
+    try:
+        train_encoders(_episodes(terrain, data_dir, "scripted,teleop"), out, EncoderConfig(steps=steps),
+                       progress=True)
+    except ValueError as exc:
+        _fail(exc)
+    console.print(f"encoders in {out}/encoders; diagnostics in {out}/diagnostics.json")
+
+
+@app.command()
+def train(
+    out: Annotated[str, typer.Option(help="Run folder (resumes after a kill).")],
+    encoders: Annotated[str, typer.Option(help="Frozen encoders folder (from train-encoders).")],
+    algo: Annotated[str, typer.Option(help="iql | bc")] = "iql",
+    terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all' (the general policy).")] = "all",
+    steps: Annotated[int, typer.Option(help="Gradient updates.")] = 50_000,
+    seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
+    data_dir: Annotated[str | None, typer.Option(help="Data folder (default: user data folder).")] = None,
+) -> None:
+    """Train an IQL or BC policy on the demonstrations of one terrain or all training terrains."""
+    from .learning import BCConfig, IQLConfig, load_encoders, train_bc, train_iql
+
+    _torch_threads()
+    try:
+        if algo not in ("iql", "bc"):
+            raise ValueError(f"Unknown --algo {algo!r}; valid: iql, bc.")
+        eps = _episodes(terrain, data_dir, "scripted,teleop")
+        enc = load_encoders(encoders)
+        if algo == "iql":
+            train_iql(eps, out, IQLConfig(steps=steps, seed=seed), encoders=enc, progress=True)
+        else:
+            train_bc(eps, out, BCConfig(steps=steps, seed=seed), encoders=enc, progress=True)
+    except ValueError as exc:
+        _fail(exc)
+    console.print(f"{algo} policy in {out} (curves.csv, curves.png, checkpoints/)")
+
+
+@app.command()
+def finetune(
+    policy: Annotated[str, typer.Option(help="IQL run or checkpoint folder to start from.")],
+    out: Annotated[str, typer.Option(help="New folder for the fine-tuned policy.")],
+    terrain: Annotated[str, typer.Option(help="Terrain to fine-tune on (an unseen one is fine).")],
+    rounds: Annotated[int, typer.Option(help="Online episodes (one per round; the paper: 20).")] = 20,
+    demos: Annotated[int, typer.Option(help="Fresh scripted episodes for z_demo on a terrain the policy lacks.")] = 10,
+    seed: Annotated[int, typer.Option(help="Seed of the online episodes and action noise.")] = 0,
+    data_dir: Annotated[str | None, typer.Option(help="Data folder (default: user data folder).")] = None,
+) -> None:
+    """Online fine-tuning: collect episodes with the current policy, append them, continue IQL."""
+    from .data.collect import CollectionRequest
+    from .data.collect import collect as run_collect
+    from .data.store import staged_episodes
+    from .experiments.reproduce import _online_collector
+    from .learning import FinetuneConfig, load_agent
+    from .learning import finetune as run_finetune
+
+    try:
+        _terrain_list(terrain)
+        agent, enc, meta = load_agent(policy)
+        known = set(meta.get("z_demo_by_terrain") or {})
+        dd = _data_dir(data_dir)
+        offline = [ep for t in sorted(known) for s in ("scripted", "teleop") for ep in staged_episodes(dd, t, s)]
+        if terrain not in known:
+            run_collect([CollectionRequest(terrain, "scripted", demos)], dd)
+            offline += staged_episodes(dd, terrain, "scripted")[:demos]
+        _torch_threads()
+        run_finetune(agent, _online_collector(terrain, seed), offline, terrain, out,
+                     FinetuneConfig(rounds=rounds, seed=seed), encoders=enc, progress=True)
+    except ValueError as exc:
+        _fail(exc)
+    console.print(f"fine-tuned policy in {out}")
+
+
+@app.command()
+def evaluate(
+    policy: Annotated[str, typer.Option(help="Checkpoint/run folder, or vertical_downward | scripted.")],
+    terrain: Annotated[str, typer.Option(help="Terrain id.")],
+    episodes: Annotated[int, typer.Option(help="Trials (evaluation seeds shared by every method).")] = 10,
+    workers: Annotated[int, typer.Option(help="Worker processes (default: CPU cores).")] = 0,
+    data_dir: Annotated[str | None, typer.Option(help="Where the terrain's scripted demos are (for z_demo).")]
+    = None,
+    json_path: Annotated[str | None, typer.Option("--json", help="Write the trials and statistics here.")] = None,
+) -> None:
+    """Evaluate a policy on the testbed: return, success, jams, duration, contact force."""
+    from pathlib import Path
+
+    from .data.store import staged_episodes
+    from .experiments.evaluate import eval_seeds
+    from .experiments.evaluate import evaluate as run_evaluate
+    from .experiments.stats import cell_stats
+    from .runtime.parallel import default_workers
+    from .runtime.provenance import versions, write_json_atomic
+
+    try:
+        _terrain_list(terrain)
+        if Path(policy).exists():
+            from .learning import load_agent
+
+            _, enc, meta = load_agent(policy)
+            z = None
+            if enc is not None and terrain not in (meta.get("z_demo_by_terrain") or {}):
+                demos = staged_episodes(_data_dir(data_dir), terrain, "scripted")[: enc.cfg.max_demos]
+                if not demos:
+                    raise ValueError(f"The policy has no z_demo for {terrain}: collect scripted demos first "
+                                     f"(excavrl collect --terrain {terrain} --source scripted --episodes 10).")
+                z = [float(v) for v in enc.z_demo(demos)]
+            elif enc is not None:
+                z = meta["z_demo_by_terrain"][terrain]["z_demo"]
+            spec = {"kind": "checkpoint", "path": str(Path(policy).resolve()), "z_demo": z}
+        else:
+            from .policies.baselines import make_policy
+
+            make_policy(policy)
+            spec = {"kind": "baseline", "name": policy}
+        trials = run_evaluate(terrain, spec, eval_seeds(episodes), workers or default_workers())
+    except ValueError as exc:
+        _fail(exc)
+    stats = cell_stats(trials)
+    console.print_json(json.dumps({k: v for k, v in stats.items() if not isinstance(v, list)}, default=str))
+    if json_path:
+        write_json_atomic(json_path, {"policy": policy, "terrain": terrain, "trials": trials, "stats": stats,
+                                      "versions": versions()})
+        console.print(f"wrote {json_path}")
+
+
+@bench_app.command("train")
+def bench_train_cmd(
+    threads: Annotated[int, typer.Option(help="torch threads (this machine: 2 cores).")] = 2,
+    json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
+) -> None:
+    """IQL gradient updates per second (batch 256) and GFLOP/s against this machine's matmul peak."""
+    from .learning import bench_train
+    from .runtime.provenance import versions, write_json_atomic
+
+    report = bench_train(threads=threads)
+    console.print_json(json.dumps(report, default=str))
+    if json_path:
+        write_json_atomic(json_path, {**report, "versions": versions()})
+        console.print(f"wrote {json_path}")
+
+
 if __name__ == "__main__":  # pragma: no cover
     app()

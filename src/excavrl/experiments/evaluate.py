@@ -63,7 +63,8 @@ def _trial(task: tuple) -> dict:
 def evaluate(terrain: str, spec: dict, seeds: list[int], workers: int, description: str = "evaluate",
              train_seed: int | None = None) -> list[dict]:
     """Run one trial per seed; returns the per-trial metrics in seed order (cell statistics: stats.py)."""
-    trials = run_tasks(_trial, [(terrain, spec, s) for s in seeds], workers, description)
+    trials = run_tasks(_trial, [(terrain, spec, s) for s in seeds], workers, description,
+                       start_method="forkserver")
     return [{**t, "train_seed": train_seed} for t in trials]
 
 

@@ -13,10 +13,10 @@ def filmstrip(frames: list[np.ndarray], n: int = 6) -> np.ndarray:
     return np.concatenate([frames[i] for i in idx], axis=1)
 
 
-def render_episode(terrain: str, policy_name: str, out: str, seed: int = 0,
+def render_episode(terrain: str, policy, out: str, seed: int = 0,
                    size: tuple[int, int] = (360, 480), max_steps: int | None = None,
                    n_strip: int = 6) -> dict:
-    """Roll out a policy with rendering and write .png (filmstrip), .mp4, or a folder of PNGs."""
+    """Roll out a policy (a name or a policy object) with rendering; write .png (filmstrip), .mp4 or PNGs."""
     import gymnasium as gym
     import imageio.v3 as iio
 
@@ -39,11 +39,14 @@ def render_episode(terrain: str, policy_name: str, out: str, seed: int = 0,
     env = gym.make("excavrl/Penetration-v0", terrain=terrain, render_mode="rgb_array",
                    render_size=size)
     frames: list[np.ndarray] = []
-    result = run_episode(env, make_policy(policy_name), seed, frames=frames, max_steps=max_steps)
+    policy = make_policy(policy) if isinstance(policy, str) else policy
+    result = run_episode(env, policy, seed, frames=frames, max_steps=max_steps)
     env.close()
     out_path.parent.mkdir(parents=True, exist_ok=True)
     if suffix == ".png":
-        iio.imwrite(out_path, filmstrip(frames, n_strip))
+        from ..runtime.provenance import write_atomic
+
+        write_atomic(out_path, iio.imwrite("<bytes>", filmstrip(frames, n_strip), extension=".png"))
     elif suffix == ".mp4":
         iio.imwrite(out_path, np.stack(frames), fps=10)
     else:

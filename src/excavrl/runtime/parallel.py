@@ -43,8 +43,11 @@ def env_for(terrain: str):
 
 
 def run_tasks(fn: Callable, tasks: Iterable, workers: int, description: str,
-              on_result: Callable | None = None) -> list:
+              on_result: Callable | None = None, start_method: str = "fork") -> list:
     """Map `fn` over tasks (in a pool when workers > 1), showing a progress bar.
+
+    `start_method="forkserver"` once this process has run torch: its OpenMP thread pool
+    does not survive a fork (the child can hang); forkserver children start clean.
 
     `on_result` sees each result as it arrives (in task order), e.g. to log it.
     """
@@ -59,7 +62,7 @@ def run_tasks(fn: Callable, tasks: Iterable, workers: int, description: str,
                     on_result(results[-1])
                 progress.advance(bar)
         else:
-            with mp.get_context("fork").Pool(workers) as pool:
+            with mp.get_context(start_method).Pool(workers) as pool:
                 for r in pool.imap(fn, tasks):
                     results.append(r)
                     if on_result is not None:

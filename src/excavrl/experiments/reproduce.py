@@ -1,0 +1,411 @@
+"""`excavrl reproduce`: the paper in simulation, as stages that resume and re-run only what changed.
+
+Stages, in order (each writes under `<out>/<stage>/`):
+    data        demonstrations per training terrain (scripted + simulated teleop) and
+                `demo_k` fresh scripted episodes per held-out terrain (its z_demo)
+    encoders    the two LSTM VAEs on the training terrains' episodes, then frozen
+    policies    BC and IQL per training terrain, and the general IQL policy on all of
+                them, for every training seed
+    finetune    online IQL from each per-terrain policy (on its terrain) and from the
+                general policy (on every terrain, the held-out ones included)
+    evaluate    every (terrain, method) cell on the shared evaluation seeds
+    filmstrips  one penetration per terrain: vertical downward and the learned policy
+    report      results.json, tables, figures, report.md/html (experiments.report)
+A stage is skipped when `<out>/stages/<stage>.json` records the hash of its inputs
+(its settings and the hashes of the stages it depends on); otherwise its folder is
+cleared and it runs again. So an interrupted run resumes where it stopped (the data
+stage and the trainers also resume inside themselves), changing one setting re-runs
+only what depends on it, and outputs of different configs are never mixed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import resource
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..runtime.parallel import default_workers
+from ..runtime.provenance import versions, write_json_atomic
+from ..terrains import get_terrain
+
+METHODS = ("vertical_downward", "demos_scripted", "demos_teleop", "bc", "iql", "iql_finetuned", "general",
+           "general_finetuned")
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    """Everything a reproduction depends on (saved as `<out>/config.json`)."""
+
+    preset: str
+    training_terrains: tuple[str, ...]
+    held_out_terrains: tuple[str, ...]
+    scripted_episodes: int  # per training terrain (paper: 100)
+    teleop_episodes: int  # per training terrain (paper: 20)
+    demo_k: int  # scripted demos combined into z_demo at test time (paper: 10)
+    train_seeds: tuple[int, ...]  # one policy of each kind per seed (paper preset: 3)
+    encoder_steps: int  # gradient steps of each VAE
+    iql_steps: int  # offline IQL updates per policy
+    bc_steps: int  # BC updates per policy
+    finetune_rounds: int  # one online episode per round (paper: 20 episodes, ~1500 transitions)
+    eval_trials: int  # trials per cell and training seed (paper: 10)
+    filmstrips: bool = True
+    data_seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("training_terrains", "held_out_terrains", "train_seeds"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        for t in self.training_terrains + self.held_out_terrains:
+            get_terrain(t)  # unknown ids fail here, naming the valid ones
+        if not self.training_terrains:
+            raise ValueError("ReproduceConfig.training_terrains is empty: name at least one terrain.")
+        if set(self.training_terrains) & set(self.held_out_terrains):
+            raise ValueError("ReproduceConfig: a terrain cannot be both a training and a held-out terrain.")
+        for name in ("scripted_episodes", "demo_k", "eval_trials", "finetune_rounds"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"ReproduceConfig.{name}={getattr(self, name)} must be >= 1.")
+        for name in ("teleop_episodes", "encoder_steps", "iql_steps", "bc_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"ReproduceConfig.{name}={getattr(self, name)} must be >= 0.")
+        if not self.train_seeds or min(self.train_seeds) < 0:
+            raise ValueError(f"ReproduceConfig.train_seeds={self.train_seeds}: give one or more seeds >= 0.")
+        if self.demo_k > self.scripted_episodes:
+            raise ValueError(f"ReproduceConfig.demo_k={self.demo_k} exceeds scripted_episodes="
+                             f"{self.scripted_episodes}: z_demo needs that many scripted demos per terrain.")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+PRESETS = {
+    # CI: the whole pipeline on the fastest terrain, minutes.
+    "tiny": ReproduceConfig("tiny", ("sand",), ("wood_blocks",), scripted_episodes=3, teleop_episodes=1, demo_k=2,
+                            train_seeds=(0,), encoder_steps=20, iql_steps=60, bc_steps=60, finetune_rounds=1,
+                            eval_trials=1, filmstrips=True),
+    # The README's main job: every table and figure, on the terrains fast enough for minutes.
+    "quick": ReproduceConfig("quick", ("sand", "wood_blocks"), ("fragmented_rocks",), scripted_episodes=6,
+                             teleop_episodes=3, demo_k=3, train_seeds=(0,), encoder_steps=200, iql_steps=1500,
+                             bc_steps=1500, finetune_rounds=2, eval_trials=3),
+    # The paper's scale.
+    "paper": ReproduceConfig("paper", ("sand", "pea_pebbles", "marble_chips", "red_mulch", "wood_blocks"),
+                             ("fragmented_rocks",), scripted_episodes=100, teleop_episodes=20, demo_k=10,
+                             train_seeds=(0, 1, 2), encoder_steps=2000, iql_steps=20_000, bc_steps=20_000,
+                             finetune_rounds=20, eval_trials=10),
+}
+
+
+def preset(name: str) -> ReproduceConfig:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"Unknown preset {name!r}; valid: {', '.join(PRESETS)}.") from None
+
+
+def _hash(payload) -> str:
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+@dataclass
+class Pipeline:
+    cfg: ReproduceConfig
+    out: Path
+    workers: int = field(default_factory=default_workers)
+    log: callable = print
+    wall: dict = field(default_factory=dict)
+    hashes: dict = field(default_factory=dict)
+
+    # --------------------------------------------------------------- stage bookkeeping
+    def _stage(self, name: str, key: dict, fn, folder_key: dict | None = None) -> dict:
+        """Run `fn(folder)` unless the stage's recorded hash matches; returns its record.
+
+        The stage folder is cleared first when it holds outputs of other inputs
+        (`folder_key`, default all of `key`): never a mix of two configs.
+        """
+        h = _hash({"stage": name, **key})
+        fh = h if folder_key is None else _hash({"stage": name, **folder_key})
+        self.hashes[name] = h
+        marker = self.out / "stages" / f"{name}.json"
+        folder = self.out / name
+        if marker.exists():
+            record = json.loads(marker.read_text())
+            if record.get("hash") == h:
+                self.log(f"[stage {name}] up to date (hash {h}), skipped")
+                self.wall[name] = record.get("wall_s", 0.0)
+                return record
+            self.log(f"[stage {name}] settings changed: re-running it")
+            marker.unlink()
+        if folder.exists() and (folder / ".inputs").exists() and (folder / ".inputs").read_text() != fh:
+            shutil.rmtree(folder)  # outputs of other settings: never mix them with these
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / ".inputs").write_text(fh)
+        self.log(f"[stage {name}] running")
+        t0 = time.perf_counter()
+        outputs = fn(folder)
+        record = {"hash": h, "wall_s": time.perf_counter() - t0, "outputs": outputs}
+        self.wall[name] = record["wall_s"]
+        write_json_atomic(marker, record)
+        return record
+
+    # --------------------------------------------------------------- stages
+    def data(self) -> dict:
+        from ..data.collect import CollectionRequest, collect
+
+        c = self.cfg
+        reqs = [CollectionRequest(t, "scripted", c.scripted_episodes, c.data_seed) for t in c.training_terrains]
+        reqs += [CollectionRequest(t, "teleop", c.teleop_episodes, c.data_seed)
+                 for t in c.training_terrains if c.teleop_episodes]
+        reqs += [CollectionRequest(t, "scripted", c.demo_k, c.data_seed) for t in c.held_out_terrains]
+        key = {"requests": [dataclasses.asdict(r) for r in reqs], "sim": _sim_key(c)}
+        self._seeds = {(r.terrain, r.source): set(r.seeds()) for r in reqs}
+        # More or fewer episodes keep the ones collected (episodes are selected by seed);
+        # other physics or seeds clear the folder.
+        return self._stage("data", key, lambda folder: {"collect": _jsonable(collect(reqs, folder, self.workers))},
+                           folder_key={"sim": key["sim"], "data_seed": c.data_seed})
+
+    def episodes(self, terrain: str, source: str | None = None) -> list:
+        """This config's episodes of `terrain` (its seeds only), scripted and teleop unless `source`."""
+        from ..data.store import staged_episodes
+
+        sources = ("scripted", "teleop") if source is None else (source,)
+        return [ep for s in sources for ep in staged_episodes(self.out / "data", terrain, s)
+                if ep.seed in self._seeds.get((terrain, s), ())]
+
+    def encoders(self) -> dict:
+        from ..learning import EncoderConfig, train_encoders
+
+        c = self.cfg
+        cfg = EncoderConfig(steps=c.encoder_steps, max_demos=c.demo_k, kl_warmup_steps=max(1, c.encoder_steps // 4),
+                            checkpoint_every=0, log_every=max(1, c.encoder_steps // 20))
+        key = {"data": self.hashes["data"], "encoder": dataclasses.asdict(cfg)}
+
+        def run(folder: Path) -> dict:
+            eps = [ep for t in c.training_terrains for ep in self.episodes(t)]
+            train_encoders(eps, folder, cfg, progress=True)
+            return {"path": str(folder / "encoders")}
+
+        return self._stage("encoders", key, run)
+
+    def _policy_dir(self, kind: str, terrain: str | None, seed: int) -> Path:
+        stage = "finetune" if kind.endswith("_finetuned") else "policies"
+        return self.out / stage / kind / (terrain or "all") / f"seed{seed}"
+
+    def policies(self) -> dict:
+        from ..learning import BCConfig, IQLConfig, load_encoders, train_bc, train_iql
+
+        c = self.cfg
+        iql = {"steps": c.iql_steps, "log_every": max(1, c.iql_steps // 50),
+               "checkpoint_every": max(1, c.iql_steps // 4)}
+        bc = {"steps": c.bc_steps, "log_every": max(1, c.bc_steps // 50), "checkpoint_every": max(1, c.bc_steps // 4)}
+        key = {"encoders": self.hashes["encoders"], "iql": iql, "bc": bc, "seeds": c.train_seeds,
+               "terrains": c.training_terrains}
+
+        def run(folder: Path) -> dict:
+            enc = load_encoders(self.out / "encoders" / "encoders")
+            for seed in c.train_seeds:
+                for t in c.training_terrains:
+                    eps = self.episodes(t)
+                    self.log(f"  iql and bc on {t}, seed {seed}")
+                    train_iql(eps, self._policy_dir("iql", t, seed), IQLConfig(seed=seed, **iql), encoders=enc,
+                              progress=True)
+                    train_bc(eps, self._policy_dir("bc", t, seed), BCConfig(seed=seed, **bc), encoders=enc,
+                             progress=True)
+                self.log(f"  general iql on {', '.join(c.training_terrains)}, seed {seed}")
+                all_eps = [ep for t in c.training_terrains for ep in self.episodes(t)]
+                train_iql(all_eps, self._policy_dir("general", None, seed), IQLConfig(seed=seed, **iql),
+                          encoders=enc, progress=True)
+            return {}
+
+        return self._stage("policies", key, run)
+
+    def finetune(self) -> dict:
+        from ..learning import FinetuneConfig, finetune, load_agent
+
+        c = self.cfg
+        key = {"policies": self.hashes["policies"], "rounds": c.finetune_rounds}
+
+        def run(folder: Path) -> dict:
+            for seed in c.train_seeds:
+                jobs = [("iql", t, t) for t in c.training_terrains]
+                jobs += [("general", None, t) for t in c.training_terrains + c.held_out_terrains]
+                for kind, src_terrain, terrain in jobs:
+                    agent, enc, _ = load_agent(self._policy_dir(kind, src_terrain, seed))
+                    offline = ([ep for t in c.training_terrains for ep in self.episodes(t)] if kind == "general"
+                               else self.episodes(terrain))
+                    if terrain in c.held_out_terrains:
+                        offline = offline + self.episodes(terrain, "scripted")  # its z_demo comes from these
+                    dest = self._policy_dir(f"{kind}_finetuned", terrain, seed)
+                    if dest.exists():
+                        shutil.rmtree(dest)  # fine-tuning does not resume inside a run: start it again
+                    self.log(f"  fine-tune {kind} on {terrain}, seed {seed}")
+                    finetune(agent, _online_collector(terrain, seed), offline, terrain, dest,
+                             FinetuneConfig(rounds=c.finetune_rounds, seed=seed), encoders=enc, progress=True)
+            return {}
+
+        return self._stage("finetune", key, run)
+
+    def _z_demo(self, terrain: str) -> list[float]:
+        """z_demo of a terrain from `demo_k` of its scripted demos (the test-time protocol)."""
+        from ..learning import load_encoders
+
+        enc = load_encoders(self.out / "encoders" / "encoders")
+        demos = self.episodes(terrain, "scripted")[: self.cfg.demo_k]
+        return [float(v) for v in enc.z_demo(demos)]
+
+    def _z_demo_points(self):
+        """z_demo of every scripted demo (K = 1), held-out terrains included, and the probe accuracy."""
+        from ..learning import load_encoders
+        from ..learning.diagnostics import z_demo_table
+
+        enc = load_encoders(self.out / "encoders" / "encoders")
+        c = self.cfg
+        demos = [ep for t in c.training_terrains + c.held_out_terrains for ep in self.episodes(t, "scripted")]
+        z1, t1, _, _ = z_demo_table(enc, demos, c.demo_k, 1, np.random.default_rng(0))
+        diag = json.loads((self.out / "encoders" / "diagnostics.json").read_text())
+        probe = (diag.get("linear_probe") or {}).get("test_accuracy")
+        return np.asarray(z1).tolist(), [str(t) for t in t1], probe
+
+    def evaluate(self) -> dict:
+        from .evaluate import episode_trials, eval_seeds, evaluate
+
+        c = self.cfg
+        key = {"finetune": self.hashes["finetune"], "trials": c.eval_trials}
+
+        def run(folder: Path) -> dict:
+            cells: dict = {}
+            seeds = eval_seeds(c.eval_trials)
+            for terrain in c.training_terrains + c.held_out_terrains:
+                row = cells.setdefault(terrain, {})
+                z = self._z_demo(terrain)
+                row["vertical_downward"] = evaluate(terrain, {"kind": "baseline", "name": "vertical_downward"},
+                                                    seeds, self.workers, f"{terrain}: vertical_downward")
+                if terrain in c.training_terrains:
+                    row["demos_scripted"] = episode_trials(self.episodes(terrain, "scripted"))
+                    if c.teleop_episodes:
+                        row["demos_teleop"] = episode_trials(self.episodes(terrain, "teleop"))
+                methods = [("general", None), ("general_finetuned", terrain)]
+                if terrain in c.training_terrains:
+                    methods = [("bc", terrain), ("iql", terrain), ("iql_finetuned", terrain)] + methods
+                for method, dir_terrain in methods:
+                    trials = []
+                    for s in c.train_seeds:
+                        spec = {"kind": "checkpoint", "path": str(self._policy_dir(method, dir_terrain, s)),
+                                "z_demo": z}
+                        trials += evaluate(terrain, spec, seeds, self.workers, f"{terrain}: {method} seed {s}",
+                                           train_seed=s)
+                    row[method] = trials
+            write_json_atomic(folder / "cells.json", cells)
+            return {"cells": str(folder / "cells.json")}
+
+        return self._stage("evaluate", key, run)
+
+    def filmstrips(self) -> dict:
+        from ..learning import load_policy
+        from .evaluate import eval_seeds
+        from .render import render_episode
+
+        c = self.cfg
+        key = {"finetune": self.hashes["finetune"], "enabled": c.filmstrips}
+
+        def run(folder: Path) -> dict:
+            strips: dict = {}
+            if not c.filmstrips:
+                return {"filmstrips": strips}
+            seed = eval_seeds(1)[0]
+            for terrain in c.training_terrains + c.held_out_terrains:
+                learned = ("iql", terrain) if terrain in c.training_terrains else ("general_finetuned", terrain)
+                policy = load_policy(self._policy_dir(learned[0], learned[1], c.train_seeds[0]),
+                                     z_demo=np.asarray(self._z_demo(terrain), np.float32))
+                strips[terrain] = {}
+                for name, pol in (("vertical_downward", "vertical_downward"), ("iql", policy)):
+                    path = folder / f"{terrain}_{name}.png"
+                    self.log(f"  filmstrip {terrain} {name}")
+                    try:
+                        render_episode(terrain, pol, str(path), seed)
+                    except RuntimeError as exc:  # no OpenGL here: the report notes the missing picture
+                        self.log(f"  [yellow]no filmstrip[/yellow]: {exc}")
+                        continue
+                    strips[terrain][name] = str(path.relative_to(self.out))
+            return {"filmstrips": strips}
+
+        return self._stage("filmstrips", key, run)
+
+    def report(self, films: dict) -> dict:
+        from .report import write_report
+
+        c = self.cfg
+        cells = json.loads((self.out / "evaluate" / "cells.json").read_text())
+        curves = {}
+        for stage in ("encoders", "policies", "finetune"):
+            for csv in sorted((self.out / stage).rglob("curves.csv")):
+                curves[str(csv.parent.relative_to(self.out))] = str(csv.relative_to(self.out))
+        z_points, z_terrains, probe = self._z_demo_points()
+        results = {
+            "preset": c.preset, "config": c.to_dict(), "versions": versions(),
+            "terrains": {"training": list(c.training_terrains), "held_out": list(c.held_out_terrains)},
+            "methods": list(METHODS),
+            "cells": {t: {m: {"n": len(tr), "trials": tr} for m, tr in row.items()} for t, row in cells.items()},
+            "training_curves": curves,
+            "z_demo": {"points": z_points, "terrains": z_terrains, "probe_accuracy": probe} if z_points else None,
+            "filmstrips": films.get("filmstrips", {}),
+            "wall_time_s": dict(self.wall),
+            "peak_rss_MB": _peak_rss_mb(),
+            "stage_hashes": dict(self.hashes),
+        }
+        write_json_atomic(self.out / "results.json", results)
+        return write_report(self.out, progress=lambda m: self.log(f"  report: {m}"))
+
+    def run(self) -> dict:
+        self.out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(self.out / "config.json", {"config": self.cfg.to_dict(), "versions": versions()})
+        t0 = time.perf_counter()
+        self.data()
+        self.encoders()
+        self.policies()
+        self.finetune()
+        self.evaluate()
+        films = self.filmstrips()["outputs"]
+        self.wall["total_before_report"] = time.perf_counter() - t0
+        rep = self.report(films)
+        self.wall["total"] = time.perf_counter() - t0
+        return rep
+
+
+def _online_collector(terrain: str, seed: int):
+    """`collect(policy, n)` for fine-tuning: episodes of the current policy on `terrain`."""
+    from ..data.recording import record_episode
+    from ..runtime.parallel import env_for
+
+    counter = {"i": 0}
+    base = 3_000_000 + 10_000 * seed  # online seeds: disjoint from data (0.., 1e6, 2e6) and evaluation (5e6)
+
+    def collect(policy, n: int) -> list:
+        out = []
+        for _ in range(n):
+            out.append(record_episode(env_for(terrain), policy, base + counter["i"], source="policy"))
+            counter["i"] += 1
+        return out
+
+    return collect
+
+
+def _sim_key(c: ReproduceConfig) -> dict:
+    from ..envs.config import PenetrationConfig
+
+    return {t: {"spec": get_terrain(t).content_hash(), "env": PenetrationConfig(terrain=t).to_dict()}
+            for t in c.training_terrains + c.held_out_terrains}
+
+
+def _peak_rss_mb() -> float:
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return max(own, kids) / 1024.0
+
+
+def _jsonable(obj):
+    return json.loads(json.dumps(obj, default=str))
