@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# Set up (if needed) and run the main job on its embedded defaults.
-# Until the full pipeline lands (issue 5), the main job is the testbed check.
+# Set up (if needed) and run the main job on its embedded defaults: the paper's
+# reproduction at the quick preset (datasets, encoders, BC/IQL, fine-tuning,
+# evaluation, tables, figures, report under runs/quick; resumable).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ./scripts/setup.sh
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
-mkdir -p runs
-.venv/bin/excavrl check-sim --episodes 5 --random-episodes 30 --json runs/check-sim.json
+.venv/bin/excavrl reproduce --preset quick --out runs/quick

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
+
+# Headless rendering by default (MuJoCo reads this when it is first imported).
+os.environ.setdefault("MUJOCO_GL", "egl")
 from typing import Annotated
 
 import typer

@@ -135,16 +135,16 @@ class Pipeline:
         if marker.exists():
             record = json.loads(marker.read_text())
             if record.get("hash") == h:
-                self.log(f"[stage {name}] up to date (hash {h}), skipped")
+                self.log(f"stage {name}: up to date (inputs {h}), skipped")
                 self.wall[name] = record.get("wall_s", 0.0)
                 return record
-            self.log(f"[stage {name}] settings changed: re-running it")
+            self.log(f"stage {name}: its inputs changed, running it again")
             marker.unlink()
         if folder.exists() and (folder / ".inputs").exists() and (folder / ".inputs").read_text() != fh:
             shutil.rmtree(folder)  # outputs of other settings: never mix them with these
         folder.mkdir(parents=True, exist_ok=True)
         (folder / ".inputs").write_text(fh)
-        self.log(f"[stage {name}] running")
+        self.log(f"stage {name}: running")
         t0 = time.perf_counter()
         outputs = fn(folder)
         record = {"hash": h, "wall_s": time.perf_counter() - t0, "outputs": outputs}
@@ -327,9 +327,9 @@ class Pipeline:
                     self.log(f"  filmstrip {terrain} {name}")
                     try:
                         render_episode(terrain, pol, str(path), seed)
-                    except RuntimeError as exc:  # no OpenGL here: the report notes the missing picture
-                        self.log(f"  [yellow]no filmstrip[/yellow]: {exc}")
-                        continue
+                    except RuntimeError as exc:  # no OpenGL here: the report notes the missing pictures
+                        self.log(f"  no filmstrips: {exc}")
+                        return {"filmstrips": strips, "error": str(exc)}
                     strips[terrain][name] = str(path.relative_to(self.out))
             return {"filmstrips": strips}
 

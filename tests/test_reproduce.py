@@ -1,0 +1,69 @@
+"""The reproduction pipeline: stage skipping by input hash, and the tiny preset end to end with a resume."""
+
+import csv
+import json
+
+import pytest
+
+from excavrl.experiments.reproduce import PRESETS, Pipeline, ReproduceConfig
+
+
+def _pipe(tmp_path, log):
+    return Pipeline(PRESETS["tiny"], tmp_path, workers=1, log=log.append)
+
+
+def test_stage_runs_once_per_input_hash_and_clears_other_outputs(tmp_path):
+    log, calls = [], []
+    pipe = _pipe(tmp_path, log)
+
+    def fn(folder):
+        calls.append(folder)
+        (folder / "out.txt").write_text("x")
+        return {"n": len(calls)}
+
+    pipe._stage("demo", {"a": 1}, fn)
+    pipe._stage("demo", {"a": 1}, fn)
+    assert len(calls) == 1 and any("up to date" in m for m in log)
+    (tmp_path / "demo" / "stale.txt").write_text("from a=1")
+    pipe._stage("demo", {"a": 2}, fn)
+    assert len(calls) == 2
+    assert not (tmp_path / "demo" / "stale.txt").exists()  # never mixed with outputs of other inputs
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="demo_k"):
+        ReproduceConfig("x", ("sand",), (), scripted_episodes=2, teleop_episodes=0, demo_k=3, train_seeds=(0,),
+                        encoder_steps=1, iql_steps=1, bc_steps=1, finetune_rounds=1, eval_trials=1)
+    with pytest.raises(ValueError, match="both a training and a held-out"):
+        ReproduceConfig("x", ("sand",), ("sand",), scripted_episodes=2, teleop_episodes=0, demo_k=1,
+                        train_seeds=(0,), encoder_steps=1, iql_steps=1, bc_steps=1, finetune_rounds=1, eval_trials=1)
+
+
+def test_tiny_pipeline_end_to_end_resumes_after_an_interruption(tmp_path):
+    import torch
+
+    torch.set_num_threads(1)
+    log = []
+    pipe = _pipe(tmp_path, log)
+
+    def interrupted(folder):
+        raise KeyboardInterrupt
+
+    pipe.evaluate = lambda: pipe._stage("evaluate", {"finetune": pipe.hashes["finetune"]}, interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        pipe.run()
+    assert not (tmp_path / "results.json").exists()
+    log2 = []
+    report = _pipe(tmp_path, log2).run()
+    for stage in ("data", "encoders", "policies", "finetune"):
+        assert any(f"stage {stage}: up to date" in m for m in log2), stage
+    assert any("stage evaluate: running" in m for m in log2)
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert set(results["cells"]) == {"sand", "wood_blocks"}
+    assert results["cells"]["sand"]["iql"]["n"] == 1 and "general_finetuned" in results["cells"]["wood_blocks"]
+    for name in ("table2.csv", "table3.csv"):
+        rows = list(csv.DictReader(open(tmp_path / name)))
+        assert rows and "return_mean" in rows[0]
+    html = (tmp_path / "report.html").read_text()
+    assert "data:image/png;base64," in html and len(report["claims"]) == 6
+    assert (tmp_path / "report.md").read_text().count("|") > 20
