@@ -23,9 +23,10 @@ def test_seeds_are_fixed_by_request_and_errors_name_the_field():
         CollectionRequest("gravel", "scripted", 3)
 
 
-def test_same_data_with_one_or_two_workers(tmp_path):
+def test_same_data_with_one_or_two_workers(tmp_path, monkeypatch):
     reqs = [CollectionRequest("sand", "scripted", 2), CollectionRequest("sand", "teleop", 1)]
-    collect(reqs, tmp_path / "w1", workers=1)
+    monkeypatch.chdir(tmp_path)
+    collect(reqs, "w1", workers=1)  # a relative data folder works too
     collect(reqs, tmp_path / "w2", workers=2)
     for src in ("scripted", "teleop"):
         a = store.staged_episodes(tmp_path / "w1", "sand", src)

@@ -324,7 +324,8 @@ def data_check_extraction(
 
 @app.command()
 def reproduce(
-    preset: Annotated[str, typer.Option(help="quick (minutes) | paper (full scale) | tiny (CI)")] = "quick",
+    preset: Annotated[str, typer.Option(
+        help="quick (minutes) | standard (+ unseen fragmented rocks) | paper (full scale) | tiny (CI)")] = "quick",
     out: Annotated[str, typer.Option(help="Output folder (resumes a run of the same config).")] = "runs/quick",
     workers: Annotated[int, typer.Option(help="Worker processes for simulation (default: CPU cores).")] = 0,
 ) -> None:

@@ -103,7 +103,8 @@ class DataDir:
     root: Path  # the data folder
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "root", Path(self.root).expanduser())
+        # Absolute: the dataset links and Minari's paths must not depend on the working folder.
+        object.__setattr__(self, "root", Path(self.root).expanduser().absolute())
 
     @property
     def staging(self) -> Path:
