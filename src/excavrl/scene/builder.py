@@ -153,8 +153,9 @@ def build_scene(cfg: SceneConfig, gains: ImpedanceGains, terrain: TerrainSpec,
                 surface: tuple[np.ndarray, np.ndarray] | None = None) -> Scene | mujoco.MjModel:
     """Compile tray + particles (+ bucket) into a model ready to step.
 
-    Particles farther than `cfg.active_half_length_m` from `active_center_x`, or lying
-    entirely below `cfg.frozen_below_m`, are frozen (static); None keeps every particle dynamic (settling).
+    Particles farther than `cfg.active_half_length_m` from `active_center_x`, or below
+    `cfg.frozen_below_m` (centre, or highest point with `cfg.freeze_by_top`), are frozen
+    (static); None keeps every particle dynamic (settling).
     Without the bucket (settling) the bare compiled model is returned.
     """
     spec = mujoco.MjSpec()
@@ -166,8 +167,9 @@ def build_scene(cfg: SceneConfig, gains: ImpedanceGains, terrain: TerrainSpec,
         if active_center_x is None:
             dynamic = np.ones(len(shapes), bool)
         else:
+            height = shapes.top_z(pos, quat) if cfg.freeze_by_top else pos[:, 2]
             dynamic = (np.abs(pos[:, 0] - active_center_x) < cfg.active_half_length_m) & (
-                shapes.top_z(pos, quat) > cfg.frozen_below_m)
+                height > cfg.frozen_below_m)
         n_dyn = int(dynamic.sum())
         add_particles(spec, terrain, shapes, pos, quat, dynamic)
     if surface is not None and (shapes is None or not len(shapes)):

@@ -59,12 +59,19 @@ class SceneConfig:
     solver_iterations: int = 15  # CG iterations: 10 let a still hull pile blow up, 15 held it
     ccd_iterations: int = 8  # convex-collision iterations (MuJoCo default 35): -15% step time
     # Particles farther than this from the centre of the bucket's reach (x) at reset, or
-    # lying entirely (their highest point) below `frozen_below_m`, are frozen into static
-    # geometry: the bucket cannot touch them within an episode (its teeth stop at the
-    # target depth, 0.02 m above the bottom of a 0.07 m fill), and frozen particles cost
-    # no solver time. Neither changes the settled bed (see EPISODE_ONLY_FIELDS).
+    # below `frozen_below_m` (see `freeze_by_top`), are frozen into static geometry (the
+    # teeth stop at the target depth, 0.02 m above the bottom of a 0.07 m fill), and
+    # frozen particles cost no solver time. None of these changes the settled bed
+    # (EPISODE_ONLY_FIELDS).
     active_half_length_m: float = 0.10
     frozen_below_m: float = 0.015
+    # False: a particle is frozen when its *centre* lies below `frozen_below_m` (the
+    # calibrated default: a vertical plunge jams on wood blocks 4 of 5 times). True: only
+    # when its highest point does (stricter: nothing frozen pokes above the reach; then
+    # measured in dev runs: the scripted demonstrator reached 5 cm in red mulch 2 of 4
+    # times instead of 0 of 5, but a vertical plunge jammed on red mulch 0 of 3 and on wood
+    # blocks rarely: the shallow bed's confinement came partly from that frozen layer).
+    freeze_by_top: bool = False
 
     def __post_init__(self) -> None:
         _positive("SceneConfig", tray_length_m=self.tray_length_m, side_gap_m=self.side_gap_m,
@@ -106,4 +113,5 @@ class SceneConfig:
         return {k: v for k, v in asdict(self).items() if k not in EPISODE_ONLY_FIELDS}
 
 
-EPISODE_ONLY_FIELDS = ("active_half_length_m", "frozen_below_m")  # applied when an episode's scene is built
+# Applied when an episode's scene is built; they do not shape the settled bed.
+EPISODE_ONLY_FIELDS = ("active_half_length_m", "frozen_below_m", "freeze_by_top")
