@@ -96,7 +96,7 @@ def duration_force(results: dict, stats: dict, path: str | Path) -> Path:
                    label=method_label(m), error_kw={"elinewidth": 0.8})
         ax.set_ylabel(label)
         ax.grid(axis="y", alpha=0.3)
-    axes[0].set_title("Demonstrations vs RL policies (bars: mean; whiskers: ± std over trials; "
+    axes[0].set_title("Demonstrations vs RL policies\n(bars: mean; whiskers: ± std over trials; "
                       "duration over non-jammed trials)", fontsize=9)
     axes[1].set_xticks(x, [terrain_label(t) for t in terrains])
     axes[0].legend(fontsize="small", ncols=min(3, len(methods)))
