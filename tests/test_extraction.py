@@ -74,7 +74,7 @@ def test_operator_backs_off_after_its_reaction_delay():
 def test_operator_velocities_stay_in_table1():
     op = SimulatedOperator()
     rng = np.random.default_rng(0)
-    limits = np.array([PARAMETER_HIGH[0], PARAMETER_HIGH[6], PARAMETER_HIGH[3]])
+    limits = np.array([PARAMETER_HIGH[0], PARAMETER_HIGH[6], PARAMETER_HIGH[3]])  # Table 1, spelled out
     for ep in range(5):
         op.reset(np.random.default_rng(ep))
         for _ in range(50):

@@ -218,8 +218,8 @@ def collect(
     console.print(table)
     console.print("datasets: " + ", ".join(report["datasets"]))
     if json_path:
-        new_steps = sum(r["transitions"] for r in report["stats"].values() if "transitions" in r)
-        write_json_atomic(json_path, {**report, "wall_time_s": wall, "transitions_total": new_steps,
+        transitions = sum(r.get("transitions", 0) for r in report["stats"].values())
+        write_json_atomic(json_path, {**report, "wall_time_s": wall, "transitions_total": transitions,
                                       "requests": [r.__dict__ for r in requests], "versions": versions()})
         console.print(f"wrote {json_path}")
 

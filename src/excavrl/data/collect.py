@@ -19,6 +19,7 @@ from ..runtime.parallel import default_workers, env_for, run_tasks
 from ..terrains import TRAINING_TERRAINS, get_terrain
 from .recording import record_episode
 from .store import affected_dataset_ids, as_data_dir, commit_episode, staged_episodes, sync_dataset
+from .summary import episode_stats
 
 COLLECT_SOURCES = ("scripted", "teleop")
 TELEOP_SEED_OFFSET = 1_000_000
@@ -61,8 +62,7 @@ def _collect_one(task: tuple) -> dict:
     ep = record_episode(env, make_source_policy(source), seed=seed, source=source)
     commit_episode(ep, root)
     return {"terrain": terrain, "source": source, "seed": seed, "steps": ep.length,
-            "return": ep.episode_return, "success": ep.success, "jammed": ep.jammed,
-            "sim_time_s": ep.length * 0.1}
+            "return": ep.episode_return, "success": ep.success, "jammed": ep.jammed}
 
 
 def paper_requests(base_seed: int = 0) -> list[CollectionRequest]:
@@ -94,21 +94,8 @@ def collect(requests: list[CollectionRequest], data_dir=None, workers: int | Non
     stats = {}
     for req in requests:
         eps = [ep for ep in staged_episodes(dd, req.terrain, req.source) if ep.seed in set(req.seeds())]
-        stats[f"{req.terrain}/{req.source}"] = episode_stats(eps)
+        stats[f"{req.terrain}/{req.source}"] = episode_stats(eps) if eps else {"episodes": 0}
     return {"collected": len(results), "datasets": ids, "stats": stats}
-
-
-def episode_stats(episodes) -> dict:
-    """Success and jam rates, returns and lengths of a list of episodes."""
-    if not episodes:
-        return {"episodes": 0}
-    ret = np.array([ep.episode_return for ep in episodes])
-    length = np.array([ep.length for ep in episodes])
-    return {"episodes": len(episodes), "transitions": int(length.sum()),
-            "success_rate": float(np.mean([ep.success for ep in episodes])),
-            "jam_rate": float(np.mean([ep.jammed for ep in episodes])),
-            "return_mean": float(ret.mean()), "return_std": float(ret.std()),
-            "length_mean": float(length.mean()), "length_std": float(length.std())}
 
 
 def _extraction_one(task: tuple) -> dict:

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..primitives import PARAMETER_HIGH
+from ..primitives import VELOCITY_LIMITS as LIMIT
 
 KEY_UP, KEY_DOWN, KEY_RIGHT, KEY_LEFT = 265, 264, 262, 263
 KEY_PAGE_UP, KEY_PAGE_DOWN, KEY_HOME, KEY_ENTER = 266, 267, 268, 257
@@ -34,7 +34,6 @@ KEY_PAGE_UP, KEY_PAGE_DOWN, KEY_HOME, KEY_ENTER = 266, 267, 268, 257
 KEY_BINDINGS = {KEY_RIGHT: (0, 1), KEY_LEFT: (0, -1), KEY_UP: (1, 1), KEY_DOWN: (1, -1),
                 KEY_PAGE_UP: (2, 1), KEY_PAGE_DOWN: (2, -1)}
 NOTCH = np.array([0.02, 0.005, 0.1])  # m/s, m/s, rad/s per key press
-LIMIT = np.array([PARAMETER_HIGH[0], PARAMETER_HIGH[6], PARAMETER_HIGH[3]])  # Table 1 speeds
 TELEOP_HUMAN_SEED_OFFSET = 2_000_000  # seeds of human episodes (simulated operator: 1_000_000)
 
 

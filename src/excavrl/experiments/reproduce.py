@@ -202,7 +202,7 @@ class Pipeline:
         return self.out / stage / kind / (terrain or "all") / f"seed{seed}"
 
     def policies(self) -> dict:
-        from ..learning import BCConfig, IQLConfig, load_encoders, train_bc, train_iql
+        from ..learning import BCConfig, IQLConfig, train_bc, train_iql
 
         c = self.cfg
         iql = {"steps": c.iql_steps, "log_every": max(1, c.iql_steps // 50),
@@ -212,7 +212,7 @@ class Pipeline:
                "terrains": c.training_terrains}
 
         def run(folder: Path) -> dict:
-            enc = load_encoders(self.out / "encoders" / "encoders")
+            enc = self._encoders()
             for seed in c.train_seeds:
                 for t in c.training_terrains:
                     eps = self.episodes(t)
@@ -255,20 +255,25 @@ class Pipeline:
 
         return self._stage("finetune", key, run)
 
+    def _encoders(self):
+        """The frozen encoders of the encoders stage, loaded once per run (it runs before every user)."""
+        if getattr(self, "_frozen", None) is None:
+            from ..learning import load_encoders
+
+            self._frozen = load_encoders(self.out / "encoders" / "encoders")
+        return self._frozen
+
     def _z_demo(self, terrain: str) -> list[float]:
         """z_demo of a terrain from `demo_k` of its scripted demos (the test-time protocol)."""
-        from ..learning import load_encoders
-
-        enc = load_encoders(self.out / "encoders" / "encoders")
+        enc = self._encoders()
         demos = self.episodes(terrain, "scripted")[: self.cfg.demo_k]
         return [float(v) for v in enc.z_demo(demos)]
 
     def _z_demo_points(self):
         """z_demo of every scripted demo (K = 1), held-out terrains included, and the probe accuracy."""
-        from ..learning import load_encoders
         from ..learning.diagnostics import z_demo_table
 
-        enc = load_encoders(self.out / "encoders" / "encoders")
+        enc = self._encoders()
         c = self.cfg
         demos = [ep for t in c.training_terrains + c.held_out_terrains for ep in self.episodes(t, "scripted")]
         z1, t1, _, _ = z_demo_table(enc, demos, c.demo_k, 1, np.random.default_rng(0))

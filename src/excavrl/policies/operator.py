@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..primitives import PARAMETER_HIGH
+from ..primitives import PARAMETER_HIGH, VELOCITY_LIMITS
 
 
 @dataclass(frozen=True)
@@ -47,15 +47,12 @@ class OperatorModel:
     def __post_init__(self) -> None:
         if not 0 <= self.skill_range[0] <= self.skill_range[1] <= 1:
             raise ValueError(f"OperatorModel.skill_range={self.skill_range} must lie in [0, 1].")
-        if not 0 < self.push_speed_m_s[0] <= self.push_speed_m_s[1] <= -PARAMETER_LOW_VZ:
+        if not 0 < self.push_speed_m_s[0] <= self.push_speed_m_s[1] <= VELOCITY_LIMITS[1]:
             raise ValueError(f"OperatorModel.push_speed_m_s={self.push_speed_m_s} must lie in "
-                             f"(0, {-PARAMETER_LOW_VZ}] m/s (Table 1 v_z).")
+                             f"(0, {VELOCITY_LIMITS[1]}] m/s (Table 1 v_z).")
         if self.wiggle_amplitude_m[1] > PARAMETER_HIGH[2]:
             raise ValueError(f"OperatorModel.wiggle_amplitude_m={self.wiggle_amplitude_m} exceeds the "
                              f"largest sweep limit {PARAMETER_HIGH[2]} m of Table 1.")
-
-
-PARAMETER_LOW_VZ = -0.03  # m/s, Table 1's fastest descent
 
 
 def _lerp(pair, s: float) -> float:
@@ -116,5 +113,4 @@ class SimulatedOperator:
                 self.rot_dir = -self.rot_dir
             w = self.rot_dir * m.rotate_speed_rad_s
         v = np.array([v_x, v_z, w]) * (1.0 + self.noise * rng.standard_normal(3))
-        limits = np.array([PARAMETER_HIGH[0], PARAMETER_HIGH[6], PARAMETER_HIGH[3]])
-        return np.clip(v, -limits, limits)
+        return np.clip(v, -VELOCITY_LIMITS, VELOCITY_LIMITS)

@@ -5,10 +5,11 @@ from .primitives import (
     PARAMETER_LOW,
     PARAMETER_NAMES,
     PARAMETER_UNITS,
+    VELOCITY_LIMITS,
     PrimitiveExecutor,
     action_to_params,
     params_to_action,
 )
 
 __all__ = ["PARAMETER_HIGH", "PARAMETER_LOW", "PARAMETER_NAMES", "PARAMETER_UNITS",
-           "PrimitiveExecutor", "action_to_params", "params_to_action"]
+           "VELOCITY_LIMITS", "PrimitiveExecutor", "action_to_params", "params_to_action"]

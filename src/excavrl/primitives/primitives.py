@@ -40,6 +40,10 @@ PARAMETER_UNITS = ("m/s", "N", "m", "rad/s", "N m", "rad", "m/s", "N")
 PARAMETER_LOW = np.array([-0.1, 25.0, 0.015, -0.5, 40.0, 0.1, -0.03, 40.0])
 PARAMETER_HIGH = np.array([0.1, 40.0, 0.03, 0.5, 70.0, 0.2, 0.03, 70.0])
 
+# Largest speed per bucket axis (v_x m/s, v_z m/s, w_pitch rad/s), Table 1: what raw
+# velocity drivers (teleoperation) may command so that extraction can express it.
+VELOCITY_LIMITS = np.array([PARAMETER_HIGH[0], PARAMETER_HIGH[6], PARAMETER_HIGH[3]])
+
 LIFT_MIN_SPEED = 0.01  # m/s: a lift slower than this would not relieve a loaded bucket
 LIFT_RELEASE_FRACTION = 0.5  # hysteresis of the lift latch
 DIRECTION_DEADBAND = 1e-9  # |v| below this has no direction (keeps the current one)
