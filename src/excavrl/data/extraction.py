@@ -40,7 +40,10 @@ class ExtractionConfig:
     agent_dt_s: float = 0.1  # duration of one agent step
     stiffness: tuple[float, float, float] = (3000.0, 3000.0, 100.0)  # impedance K (N/m, N/m, N m/rad)
     compensate_compliance: bool = True  # add the spring deflection change to the displacement
-    dead_band: tuple[float, float, float] = (0.002, 0.001, 0.01)  # |v| below this keeps the sign
+    # |v| below this keeps the current sign (m/s, m/s, rad/s): small against the operator's
+    # sweep, descent and rotation speeds (20-70 mm/s, 8-26 mm/s, 0.2 rad/s), so tremor
+    # around zero does not cut a segment.
+    dead_band: tuple[float, float, float] = (0.002, 0.001, 0.01)
     force_margin: float = 1.2  # limits sit this factor above the forces that did not turn the axis
     # The turn itself is carried by the sign flip of the next step's velocity (the primitive
     # re-sets its direction then); the displacement limit sits this far beyond the recorded
