@@ -1,4 +1,6 @@
 import dataclasses
+import hashlib
+import json
 
 import numpy as np
 import pytest
@@ -88,3 +90,62 @@ def test_particle_top_matches_the_rotated_geometry():
                 r, h = shapes.size[i, :2]
                 expect = r + h * abs(rz[2])
             assert top[i] == pytest.approx(pos[i, 2] + expect, abs=1e-12)
+
+
+def test_bottom_particles_freeze_unless_they_poke_into_the_reach():
+    """Frozen: far from the reach, or centre low and top below the teeth's target plane."""
+    from excavrl.scene.builder import build_scene
+    from excavrl.scene.bucket import ImpedanceGains
+    from excavrl.scene.config import SceneConfig
+    from excavrl.terrains.particles import ParticleShapes
+
+    spec = get_terrain("red_mulch")
+    size = np.tile([0.025, 0.01, 0.004], (4, 1))  # a 50 x 20 x 8 mm strip
+    shapes = ParticleShapes("box", size, None)
+    flat, tilted = [1, 0, 0, 0], [np.cos(0.6), 0, np.sin(0.6), 0]  # tilted 69 deg about y
+    pos = np.array([[0.0, 0, 0.006], [0.06, 0, 0.012], [0.0, 0, 0.04], [0.15, 0, 0.04]])
+    quat = np.array([flat, tilted, flat, flat], float)
+    top = shapes.top_z(pos, quat)
+    assert top[0] < 0.02 < top[1]
+    cfg = SceneConfig()
+    scene = build_scene(cfg, ImpedanceGains(), spec, shapes, pos, quat, cfg.slab_width_m(),
+                        active_center_x=0.0)
+    # flat low strip and far strip frozen; the tilted one pokes above 0.02 m and stays free
+    assert scene.n_dynamic_particles == 2
+    names = {scene.model.body(i).name for i in range(scene.model.nbody)}
+    assert {"p1", "p2"} <= names and not {"p0", "p3"} & names
+    centre_only = dataclasses.replace(cfg, frozen_top_below_m=None)
+    scene = build_scene(centre_only, ImpedanceGains(), spec, shapes, pos, quat, cfg.slab_width_m(),
+                        active_center_x=0.0)
+    assert scene.n_dynamic_particles == 1
+    with pytest.raises(ValueError, match="frozen_top_below_m"):
+        SceneConfig(frozen_top_below_m=0.5)
+
+
+def test_rolling_friction_gives_six_dimensional_contacts_and_keeps_old_hashes():
+    from excavrl.scene.builder import build_scene
+    from excavrl.scene.bucket import ImpedanceGains
+    from excavrl.scene.config import SceneConfig
+
+    pea = get_terrain("pea_pebbles")
+    assert pea.rolling_friction_m > 0
+    shapes = sample_shapes(pea, 3, np.random.default_rng(0))
+    pos = np.array([[0.0, 0, 0.04], [0.03, 0, 0.04], [-0.03, 0, 0.04]])
+    quat = np.tile([1.0, 0, 0, 0], (3, 1))
+    cfg = SceneConfig()
+    for spec, condim in ((pea, 6), (dataclasses.replace(pea, rolling_friction_m=0.0), 3)):
+        scene = build_scene(cfg, ImpedanceGains(), spec, shapes, pos, quat, cfg.slab_width_m(),
+                            active_center_x=0.0)
+        g = scene.model.geom("pg0")
+        assert int(g.condim[0]) == condim
+        if condim == 6:
+            assert g.friction[2] == pytest.approx(pea.rolling_friction_m)
+    # a field added later leaves the hash of a spec at its neutral value unchanged
+    wood = get_terrain("wood_blocks")
+    old_payload = {k: v for k, v in wood.to_dict().items()
+                   if k not in ("description", "sources", "rolling_friction_m")}
+    old_hash = hashlib.sha256(json.dumps(old_payload, sort_keys=True).encode()).hexdigest()[:16]
+    assert wood.content_hash() == old_hash
+    assert wood.content_hash() != dataclasses.replace(wood, rolling_friction_m=0.001).content_hash()
+    with pytest.raises(ValueError, match="rolling_friction_m"):
+        dataclasses.replace(wood, rolling_friction_m=-1.0)

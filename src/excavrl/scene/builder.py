@@ -73,12 +73,13 @@ def add_tray(spec: mujoco.MjSpec, cfg: SceneConfig, slab_width_m: float,
 
 
 def _particle_geom_kwargs(terrain: TerrainSpec, shapes: ParticleShapes, i: int, mesh: str | None):
+    rolling = terrain.rolling_friction_m
     kw = dict(
-        friction=(terrain.friction, 0.005, 0.0001),
+        friction=(terrain.friction, rolling, rolling) if rolling else (terrain.friction, 0.005, 0.0001),
         solref=(terrain.solref_timeconst_s, terrain.solref_dampratio),
         density=terrain.density_kg_m3,
         rgba=terrain_rgba(terrain),
-        condim=3,
+        condim=6 if rolling else 3,
     )
     if shapes.shape == "capsule":
         kw.update(type=_GEOM.mjGEOM_CAPSULE, size=shapes.size[i])
@@ -154,8 +155,8 @@ def build_scene(cfg: SceneConfig, gains: ImpedanceGains, terrain: TerrainSpec,
     """Compile tray + particles (+ bucket) into a model ready to step.
 
     Particles farther than `cfg.active_half_length_m` from `active_center_x`, or below
-    `cfg.frozen_below_m` (centre, or highest point with `cfg.freeze_by_top`), are frozen
-    (static); None keeps every particle dynamic (settling).
+    `cfg.frozen_below_m` (centre) with their highest point below `cfg.frozen_top_below_m`,
+    are frozen (static); None keeps every particle dynamic (settling).
     Without the bucket (settling) the bare compiled model is returned.
     """
     spec = mujoco.MjSpec()
@@ -167,9 +168,10 @@ def build_scene(cfg: SceneConfig, gains: ImpedanceGains, terrain: TerrainSpec,
         if active_center_x is None:
             dynamic = np.ones(len(shapes), bool)
         else:
-            height = shapes.top_z(pos, quat) if cfg.freeze_by_top else pos[:, 2]
-            dynamic = (np.abs(pos[:, 0] - active_center_x) < cfg.active_half_length_m) & (
-                height > cfg.frozen_below_m)
+            frozen = pos[:, 2] < cfg.frozen_below_m
+            if cfg.frozen_top_below_m is not None:
+                frozen &= shapes.top_z(pos, quat) < cfg.frozen_top_below_m
+            dynamic = (np.abs(pos[:, 0] - active_center_x) < cfg.active_half_length_m) & ~frozen
         n_dyn = int(dynamic.sum())
         add_particles(spec, terrain, shapes, pos, quat, dynamic)
     if surface is not None and (shapes is None or not len(shapes)):

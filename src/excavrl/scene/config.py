@@ -59,19 +59,17 @@ class SceneConfig:
     solver_iterations: int = 15  # CG iterations: 10 let a still hull pile blow up, 15 held it
     ccd_iterations: int = 8  # convex-collision iterations (MuJoCo default 35): -15% step time
     # Particles farther than this from the centre of the bucket's reach (x) at reset, or
-    # below `frozen_below_m` (see `freeze_by_top`), are frozen into static geometry (the
-    # teeth stop at the target depth, 0.02 m above the bottom of a 0.07 m fill), and
-    # frozen particles cost no solver time. None of these changes the settled bed
-    # (EPISODE_ONLY_FIELDS).
+    # with their centre below `frozen_below_m` and their highest point below
+    # `frozen_top_below_m`, are frozen into static geometry: frozen particles cost no
+    # solver time, and the frozen bottom layer confines the bed like the deep tray of the
+    # paper. None of these changes the settled bed (EPISODE_ONLY_FIELDS).
     active_half_length_m: float = 0.10
     frozen_below_m: float = 0.015
-    # False: a particle is frozen when its *centre* lies below `frozen_below_m` (the
-    # calibrated default: a vertical plunge jams on wood blocks 4 of 5 times). True: only
-    # when its highest point does (stricter: nothing frozen pokes above the reach; then
-    # measured in dev runs: the scripted demonstrator reached 5 cm in red mulch 2 of 4
-    # times instead of 0 of 5, but a vertical plunge jammed on red mulch 0 of 3 and on wood
-    # blocks rarely: the shallow bed's confinement came partly from that frozen layer).
-    freeze_by_top: bool = False
+    # The teeth stop at the target depth, 0.02 m above the bottom of a 0.07 m fill: a
+    # bottom particle poking above that plane stays dynamic, or a tilted frozen strip
+    # would be an immovable floor just short of the target (docs/physics.md, 'Active zone').
+    # None: the centre alone decides.
+    frozen_top_below_m: float | None = 0.02
 
     def __post_init__(self) -> None:
         _positive("SceneConfig", tray_length_m=self.tray_length_m, side_gap_m=self.side_gap_m,
@@ -80,6 +78,10 @@ class SceneConfig:
         if not 0.0 <= self.frozen_below_m < self.fill_height_m:
             raise ValueError(f"SceneConfig.frozen_below_m={self.frozen_below_m} is invalid: expected "
                              f"0 <= frozen_below_m < fill_height_m ({self.fill_height_m} m).")
+        top = self.frozen_top_below_m
+        if top is not None and not 0.0 <= top < self.fill_height_m:
+            raise ValueError(f"SceneConfig.frozen_top_below_m={top} is invalid: expected None or "
+                             f"0 <= frozen_top_below_m < fill_height_m ({self.fill_height_m} m).")
         if self.fill_height_m < 0.06:
             raise ValueError(
                 f"SceneConfig.fill_height_m={self.fill_height_m} is too shallow: the target "
@@ -114,4 +116,4 @@ class SceneConfig:
 
 
 # Applied when an episode's scene is built; they do not shape the settled bed.
-EPISODE_ONLY_FIELDS = ("active_half_length_m", "frozen_below_m", "freeze_by_top")
+EPISODE_ONLY_FIELDS = ("active_half_length_m", "frozen_below_m", "frozen_top_below_m")

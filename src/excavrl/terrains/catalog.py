@@ -63,9 +63,15 @@ register(TerrainSpec(
     aspect_range=(0.65, 0.9),  # diameter / length: rounded, slightly elongated
     density_kg_m3=2650.0,  # quartz
     friction=0.5,  # wet/dry rounded gravel, 0.4-0.6
+    # Real pebbles are not smooth capsules: rolling resistance stands in for their shape
+    # (~0.2 x the 8-10 mm radius). Without it a plunge jammed 1 of 5 times, with it 4 of 5
+    # (docs/physics.md), at half the speed (6 constraint rows per contact instead of 3).
+    rolling_friction_m=0.002,
     solref_timeconst_s=0.004,
     physical_size_range_m=(0.006, 0.010),
-    sources="Density: quartz 2650 kg/m^3; friction: gravel-on-gravel 0.4-0.6.",
+    sources="Density: quartz 2650 kg/m^3; friction: gravel-on-gravel 0.4-0.6; rolling "
+            "resistance for shape: Wensrich & Katterfeld, Powder Technol. 2012 (mu_r 0.1-0.3).",
+    spec_version=2,
 ))
 
 register(TerrainSpec(

@@ -17,6 +17,9 @@ ModelKind = Literal["particles", "rft"]
 ShapeKind = Literal["capsule", "box", "hull"]
 
 _SHAPES = ("capsule", "box", "hull")
+# Fields added after beds were first cached, with the value that reproduces the old
+# physics: left out of the content hash at that value, so existing caches stay valid.
+_ADDED_LATER = {"rolling_friction_m": 0.0}
 
 
 def _check_range(name: str, value: tuple[float, float], low: float, high: float) -> None:
@@ -43,6 +46,10 @@ class TerrainSpec:
     hull_points: int = 10  # hull only: random points whose convex hull is the particle
     density_kg_m3: float = 2650.0  # solid density of one particle
     friction: float = 0.5  # Coulomb sliding friction coefficient, particle-particle
+    # Rolling resistance (m: resisting torque / normal force), 0 = none. Coarse-grained
+    # DEM uses it for the shape irregularity a smooth primitive lacks; costs 6 rows per
+    # contact instead of 3.
+    rolling_friction_m: float = 0.0
     solref_timeconst_s: float = 0.004  # contact stiffness time constant (>= 2 timesteps)
     solref_dampratio: float = 1.0  # contact damping ratio (1 = critical)
     physical_size_range_m: tuple[float, float] = (0.0, 0.0)  # the real material's sizes
@@ -89,6 +96,9 @@ class TerrainSpec:
                 )
             if not 0.0 < self.friction <= 2.0:
                 raise ValueError(f"TerrainSpec.friction={self.friction} is invalid: expected (0, 2].")
+            if not 0.0 <= self.rolling_friction_m <= 0.01:
+                raise ValueError(f"TerrainSpec.rolling_friction_m={self.rolling_friction_m} is invalid: "
+                                 "expected 0..0.01 m (0 = no rolling resistance).")
             if not 0.0 < self.solref_timeconst_s <= 0.1:
                 raise ValueError(
                     f"TerrainSpec.solref_timeconst_s={self.solref_timeconst_s} is invalid: "
@@ -121,5 +131,6 @@ class TerrainSpec:
 
     def content_hash(self) -> str:
         """Hash of every physical field: a changed spec never reuses an old cached bed."""
-        payload = {k: v for k, v in self.to_dict().items() if k not in ("description", "sources")}
+        payload = {k: v for k, v in self.to_dict().items() if k not in ("description", "sources")
+                   and not (k in _ADDED_LATER and v == _ADDED_LATER[k])}
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
