@@ -94,8 +94,8 @@ def test_particle_top_matches_the_rotated_geometry():
 
 def test_bottom_particles_freeze_unless_they_poke_into_the_reach():
     """Frozen: far from the reach, or centre low and top below the teeth's target plane."""
-    from excavrl.scene.builder import build_scene
     from excavrl.scene.bucket import ImpedanceGains
+    from excavrl.scene.builder import build_scene
     from excavrl.scene.config import SceneConfig
     from excavrl.terrains.particles import ParticleShapes
 
@@ -123,8 +123,8 @@ def test_bottom_particles_freeze_unless_they_poke_into_the_reach():
 
 
 def test_rolling_friction_gives_six_dimensional_contacts_and_keeps_old_hashes():
-    from excavrl.scene.builder import build_scene
     from excavrl.scene.bucket import ImpedanceGains
+    from excavrl.scene.builder import build_scene
     from excavrl.scene.config import SceneConfig
 
     pea = get_terrain("pea_pebbles")
