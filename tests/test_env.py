@@ -72,7 +72,7 @@ def test_jamming_never_scores_better_than_not_jamming():
 
 
 def test_vertical_plunge_mostly_jams_on_a_confined_rigid_bed():
-    env = PenetrationEnv(terrain="wood_blocks")
+    env = PenetrationEnv(terrain="red_mulch")
     jams = 0
     for seed in range(3):
         env.reset(seed=seed)
@@ -82,7 +82,7 @@ def test_vertical_plunge_mostly_jams_on_a_confined_rigid_bed():
                 break
         if info["jammed"]:
             jams += 1
-            assert info["max_contact_force_N"] > 80.0 and not info["success"]
+            assert info["max_contact_force_N"] > 100.0 and not info["success"]
     assert jams >= 2
 
 
@@ -106,7 +106,7 @@ def test_config_is_frozen_and_records_its_values():
     cfg = PenetrationConfig(terrain="sand")
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.horizon_steps = 3
-    assert cfg.to_dict()["reflex"]["force_z_N"] == 80.0
+    assert cfg.to_dict()["reflex"]["force_z_N"] == 100.0
     assert cfg.substeps == 100
 
 

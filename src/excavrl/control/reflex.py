@@ -19,10 +19,9 @@ class ReflexConfig:
     """Upper thresholds of the halt, per component of the external wrench at the wrist."""
 
     force_x_N: float = 100.0  # 2.5x the largest sweep limit (40 N)
-    # 10 N above the largest penetrate limit (70 N): the margin covers the overshoot of a
-    # reacting primitive (scripted runs peaked at 72 N); at 100 N a straight plunge
-    # jammed in only 1-2 of 5 runs on marble chips and wood blocks (docs/physics.md).
-    force_z_N: float = 80.0
+    # 1.4x the largest penetrate limit (70 N). At 80 N a plunge into sand jammed too (17
+    # of 20; the paper's sand never jams), so the halt stays here (docs/physics.md).
+    force_z_N: float = 100.0
     moment_pitch_Nm: float = 100.0  # 1.4x the largest rotate limit (70 N m)
 
     def __post_init__(self) -> None:
