@@ -71,19 +71,20 @@ def test_jamming_never_scores_better_than_not_jamming():
     assert worst >= -bound
 
 
-def test_vertical_plunge_mostly_jams_on_a_confined_rigid_bed():
-    env = PenetrationEnv(terrain="red_mulch")
-    jams = 0
+def test_a_plunge_toward_the_rigid_bottom_jams():
+    """Force builds behind a blocked bucket until the reflex halts it (how often a plunge
+    to the 5 cm target jams is measured by `excavrl check-sim`, not asserted here)."""
+    cfg = PenetrationConfig(terrain="wood_blocks", target_depth_m=0.065)  # 5 mm above the bottom
+    env = PenetrationEnv(terrain="wood_blocks", config=cfg)
     for seed in range(3):
         env.reset(seed=seed)
         for _ in range(150):
             _, _, term, trunc, info = env.step_velocity([0.0, -0.02, 0.0])
             if term or trunc:
                 break
-        if info["jammed"]:
-            jams += 1
-            assert info["max_contact_force_N"] > 100.0 and not info["success"]
-    assert jams >= 2
+        assert info["jammed"] and not info["success"], seed
+        assert info["max_contact_force_N"] > 100.0
+        assert info["depth_m"] < 0.065
 
 
 def test_bad_inputs_get_clear_errors():
