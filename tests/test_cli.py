@@ -32,6 +32,39 @@ def test_check_sim_writes_the_json_report(tmp_path):
                 "scripted_mean_steps", "scripted_return_mean", "scripted_return_std",
                 "mean_max_contact_force_N", "realtime_factor", "unstable_episodes"):
         assert key in row
+    targets = json.loads(out.read_text())["targets"]
+    assert [t["met"] for t in targets][-1] is None  # 1 random episode: stability not judged
+    assert "acceptance targets" in result.output
+
+
+def _terrain_row(**over):
+    row = {"vertical_downward_jam_rate": 0.9, "scripted_success_rate": 0.7, "scripted_jam_rate": 0.0,
+           "scripted_mean_steps": 80.0, "scripted_return_std_over_abs_mean": 0.3,
+           "mean_max_contact_force_N": 60.0, "fixed_sequence_final_depth_std_m": 0.002,
+           "random_episodes": 40, "unstable_episodes": 0, "mujoco_warnings": 0}
+    return {**row, **over}
+
+
+def test_check_sim_targets_name_what_is_missed():
+    from excavrl.experiments.check_sim import targets
+
+    rows = {t: _terrain_row() for t in ("sand", "pea_pebbles", "marble_chips", "red_mulch",
+                                        "wood_blocks", "fragmented_rocks")}
+    rows["fragmented_rocks"]["mean_max_contact_force_N"] = 90.0
+    assert all(t["met"] for t in targets({"terrains": rows}))
+    rows["marble_chips"]["vertical_downward_jam_rate"] = 0.2
+    rows["wood_blocks"]["vertical_downward_jam_rate"] = 0.4
+    rows["red_mulch"]["scripted_mean_steps"] = 130.0
+    rows["sand"]["mean_max_contact_force_N"] = 95.0
+    rows["pea_pebbles"]["unstable_episodes"] = 1
+    got = {t["target"].split(":")[0]: t for t in targets({"terrains": rows})}
+    plunge = next(t for name, t in got.items() if name.startswith("vertical plunge"))
+    assert plunge["met"] is False and plunge["measured"].startswith("3 of 5")
+    assert got["red_mulch"]["met"] is False and "mean steps 130" in got["red_mulch"]["measured"]
+    assert got["wood_blocks"]["met"] is True  # the plunge is not the scripted target
+    assert "fragmented_rocks" not in got  # held out: no scripted target
+    assert got["fragmented rocks have the highest mean max contact force"]["met"] is False
+    assert got["0 unstable episodes over >= 200 random-action episodes"]["met"] is False
 
 
 def test_render_writes_a_filmstrip(tmp_path):

@@ -11,6 +11,7 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 app = typer.Typer(help="excavrl: bucket penetration into terrains of rigid objects.",
@@ -88,6 +89,13 @@ def check_sim_cmd(
         table.add_row(t, *[f"{row[c]:.3g}" if isinstance(row[c], float) else str(row[c])
                            for c in cols])
     console.print(table)
+    verdicts = Table(title="the testbed's acceptance targets")
+    for c in ("target", "measured", "met"):
+        verdicts.add_column(c)
+    for row in report["targets"]:
+        met = {True: "yes", False: "no", None: "not measured"}[row["met"]]
+        verdicts.add_row(escape(row["target"]), escape(row["measured"]), met)
+    console.print(verdicts)
     if json_path:
         console.print(f"wrote {json_path}")
 

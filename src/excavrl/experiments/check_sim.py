@@ -151,6 +151,73 @@ def check_sim(terrains: list[str], episodes: int, random_episodes: int, workers:
             "mean_dynamic_particles": float(np.mean([r["n_dynamic_particles"] for r in mine])),
         }
     report["unstable_reasons"] = sorted({r["unstable_reason"] for r in rows if r["unstable"]})
+    report["targets"] = targets(report)
     if json_path:
         write_json_atomic(json_path, report)
     return report
+
+
+# The issue's acceptance targets for the testbed (docs/physics.md, 'check-sim').
+PLUNGE_JAM_RATE = 0.8  # a straight plunge jams in >= 80% of episodes ...
+PLUNGE_TERRAINS_OF_FIVE = 4  # ... on >= 4 of the 5 rigid-object terrains
+SCRIPTED_MAX_JAM_RATE = 0.2
+SCRIPTED_MIN_SUCCESS_RATE = 0.5
+SCRIPTED_STEPS = (40.0, 120.0)
+SCRIPTED_MIN_RELATIVE_SPREAD = 0.15  # return std / |return mean|
+MIN_RANDOM_EPISODES = 200
+
+
+def targets(report: dict) -> list[dict]:
+    """Each acceptance target with what this run measured and whether it is met.
+
+    A target whose terrains were not all run is judged on those that were (the
+    plunge count scales: 4 of 5 rigid terrains becomes n - 1 of n).
+    """
+    rows = report["terrains"]
+    rigid = [t for t in rows if get_terrain(t).model == "particles"]
+    training = [t for t in rows if not get_terrain(t).held_out]
+    out = []
+
+    def add(name: str, measured: str, met: bool | None) -> None:
+        out.append({"target": name, "measured": measured, "met": met})
+
+    if rigid:
+        need = PLUNGE_TERRAINS_OF_FIVE if len(rigid) >= 5 else max(1, len(rigid) - 1)
+        jammy = [t for t in rigid if rows[t]["vertical_downward_jam_rate"] >= PLUNGE_JAM_RATE]
+        rates = ", ".join(f"{t} {rows[t]['vertical_downward_jam_rate']:.2f}" for t in rigid)
+        add(f"vertical plunge jams >= {PLUNGE_JAM_RATE:.0%} on >= {need} of {len(rigid)} rigid terrains",
+            f"{len(jammy)} of {len(rigid)} ({rates})", len(jammy) >= need)
+    for t in training:
+        r = rows[t]
+        fails = []
+        if r["scripted_jam_rate"] > SCRIPTED_MAX_JAM_RATE:
+            fails.append(f"jam rate {r['scripted_jam_rate']:.2f}")
+        if r["scripted_success_rate"] < SCRIPTED_MIN_SUCCESS_RATE:
+            fails.append(f"success {r['scripted_success_rate']:.2f}")
+        if not SCRIPTED_STEPS[0] <= r["scripted_mean_steps"] <= SCRIPTED_STEPS[1]:
+            fails.append(f"mean steps {r['scripted_mean_steps']:.0f}")
+        if r["scripted_return_std_over_abs_mean"] < SCRIPTED_MIN_RELATIVE_SPREAD:
+            fails.append(f"return spread {r['scripted_return_std_over_abs_mean']:.2f}")
+        measured = (f"jam {r['scripted_jam_rate']:.2f}, success {r['scripted_success_rate']:.2f}, "
+                    f"steps {r['scripted_mean_steps']:.0f}, spread {r['scripted_return_std_over_abs_mean']:.2f}")
+        add(f"{t}: scripted safe but sub-optimal (jam <= {SCRIPTED_MAX_JAM_RATE}, success >= "
+            f"{SCRIPTED_MIN_SUCCESS_RATE}, steps {SCRIPTED_STEPS[0]:.0f}-{SCRIPTED_STEPS[1]:.0f}, "
+            f"spread >= {SCRIPTED_MIN_RELATIVE_SPREAD})",
+            measured + ("" if not fails else " (misses: " + "; ".join(fails) + ")"), not fails)
+    if "fragmented_rocks" in rows and len(rows) > 1:
+        force = {t: r["mean_max_contact_force_N"] for t, r in rows.items()}
+        top = max(force, key=force.get)
+        add("fragmented rocks have the highest mean max contact force",
+            f"highest: {top} {force[top]:.1f} N (fragmented_rocks {force['fragmented_rocks']:.1f} N)",
+            top == "fragmented_rocks")
+    spread = {t: r["fixed_sequence_final_depth_std_m"] for t, r in rows.items()}
+    add("one fixed action sequence gives different outcomes on different beds",
+        ", ".join(f"{t} depth std {v * 1000:.2f} mm" for t, v in spread.items()),
+        all(v > 0 for v in spread.values()))
+    n_random = sum(r["random_episodes"] for r in rows.values())
+    unstable = sum(r["unstable_episodes"] for r in rows.values())
+    warnings = sum(r["mujoco_warnings"] for r in rows.values())
+    add(f"0 unstable episodes over >= {MIN_RANDOM_EPISODES} random-action episodes",
+        f"{unstable} unstable of all episodes, {n_random} random-action episodes, {warnings} MuJoCo warnings",
+        (unstable == 0) if n_random >= MIN_RANDOM_EPISODES else None)
+    return out
