@@ -1,7 +1,11 @@
 """The Gymnasium environment: bucket penetration into a bed of rigid objects.
 
 Version history
-    v0: first release (MuJoCo 4.0.1, bed format 1).
+    v0: in development until the first release (MuJoCo 4.0.1, bed format 1); its physics
+        still changes with calibration, recorded in each terrain's spec_version and the
+        scene config saved beside every result. 2026-12-13: a bottom particle is frozen
+        only if it also stays below the teeth's target plane; pea pebbles v2 (rolling
+        resistance).
 
 Observation (9 float32): c = (x, z, pitch) of the wrist relative to the origin pose
 (m, m, rad); their velocities (m/s, m/s, rad/s); the estimated terrain wrench
