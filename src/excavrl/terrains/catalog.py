@@ -64,8 +64,8 @@ register(TerrainSpec(
     density_kg_m3=2650.0,  # quartz
     friction=0.5,  # wet/dry rounded gravel, 0.4-0.6
     # Real pebbles are not smooth capsules: rolling resistance stands in for their shape
-    # (~0.2 x the 8-10 mm radius). Without it a plunge jammed 1 of 5 times, with it 4 of 5
-    # (docs/physics.md), at half the speed (6 constraint rows per contact instead of 3).
+    # (~0.2 x the 8-10 mm radius). A plunge jammed 1 of 5 times without it, 4 of 5 with it
+    # on the same seeds (8 of 20 in check-sim; docs/physics.md), at about half the speed.
     rolling_friction_m=0.002,
     solref_timeconst_s=0.004,
     physical_size_range_m=(0.006, 0.010),

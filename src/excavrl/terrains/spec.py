@@ -46,7 +46,7 @@ class TerrainSpec:
     hull_points: int = 10  # hull only: random points whose convex hull is the particle
     density_kg_m3: float = 2650.0  # solid density of one particle
     friction: float = 0.5  # Coulomb sliding friction coefficient, particle-particle
-    # Rolling resistance (m: resisting torque / normal force), 0 = none. Coarse-grained
+    # Rolling (and torsional) resistance (m: resisting torque / normal force), 0 = none. Coarse-grained
     # DEM uses it for the shape irregularity a smooth primitive lacks; costs 6 rows per
     # contact instead of 3.
     rolling_friction_m: float = 0.0
