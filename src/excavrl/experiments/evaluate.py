@@ -63,9 +63,23 @@ def _trial(task: tuple) -> dict:
 def evaluate(terrain: str, spec: dict, seeds: list[int], workers: int, description: str = "evaluate",
              train_seed: int | None = None) -> list[dict]:
     """Run one trial per seed; returns the per-trial metrics in seed order (cell statistics: stats.py)."""
-    trials = run_tasks(_trial, [(terrain, spec, s) for s in seeds], workers, description,
-                       start_method="forkserver")
-    return [{**t, "train_seed": train_seed} for t in trials]
+    return evaluate_cells({"cell": (terrain, spec, train_seed)}, seeds, workers, description)["cell"]
+
+
+def evaluate_cells(cells: dict, seeds: list[int], workers: int, description: str = "evaluate") -> dict:
+    """Every trial of many cells in one worker pool: {name: (terrain, spec, train_seed)} -> {name: trials}.
+
+    One pool for all: workers stay busy across cells (a pool per cell of 3 trials on 2
+    workers leaves one idle for a third of the time) and start, import and build their
+    environments once.
+    """
+    tasks = [(terrain, spec, s) for terrain, spec, _ in cells.values() for s in seeds]
+    trials = run_tasks(_trial, tasks, workers, description, start_method="forkserver")
+    out, i = {}, 0
+    for name, (_, _, train_seed) in cells.items():
+        out[name] = [{**t, "train_seed": train_seed} for t in trials[i:i + len(seeds)]]
+        i += len(seeds)
+    return out
 
 
 def episode_trials(episodes, agent_dt_s: float = 0.1) -> list[dict]:

@@ -23,15 +23,17 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 import resource
 import shutil
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ..runtime.parallel import default_workers
+from ..runtime.parallel import default_workers, run_tasks
 from ..runtime.provenance import versions, write_json_atomic
 from ..terrains import get_terrain
 
@@ -176,11 +178,7 @@ class Pipeline:
 
     def episodes(self, terrain: str, source: str | None = None) -> list:
         """This config's episodes of `terrain` (its seeds only), scripted and teleop unless `source`."""
-        from ..data.store import staged_episodes
-
-        sources = ("scripted", "teleop") if source is None else (source,)
-        return [ep for s in sources for ep in staged_episodes(self.out / "data", terrain, s)
-                if ep.seed in self._seeds.get((terrain, s), ())]
+        return _episodes_of(self.out, self._seeds, terrain, source)
 
     def encoders(self) -> dict:
         from ..learning import EncoderConfig, train_encoders
@@ -202,8 +200,6 @@ class Pipeline:
         return self.out / stage / kind / (terrain or "all") / f"seed{seed}"
 
     def policies(self) -> dict:
-        from ..learning import BCConfig, IQLConfig, train_bc, train_iql
-
         c = self.cfg
         iql = {"steps": c.iql_steps, "log_every": max(1, c.iql_steps // 50),
                "checkpoint_every": max(1, c.iql_steps // 4)}
@@ -212,45 +208,38 @@ class Pipeline:
                "terrains": c.training_terrains}
 
         def run(folder: Path) -> dict:
-            enc = self._encoders()
+            jobs = []  # IQL first: the longest jobs start first, so the pool's tail is short
             for seed in c.train_seeds:
-                for t in c.training_terrains:
-                    eps = self.episodes(t)
-                    self.log(f"  iql and bc on {t}, seed {seed}")
-                    train_iql(eps, self._policy_dir("iql", t, seed), IQLConfig(seed=seed, **iql), encoders=enc,
-                              progress=True)
-                    train_bc(eps, self._policy_dir("bc", t, seed), BCConfig(seed=seed, **bc), encoders=enc,
-                             progress=True)
-                self.log(f"  general iql on {', '.join(c.training_terrains)}, seed {seed}")
-                all_eps = [ep for t in c.training_terrains for ep in self.episodes(t)]
-                train_iql(all_eps, self._policy_dir("general", None, seed), IQLConfig(seed=seed, **iql),
-                          encoders=enc, progress=True)
+                jobs.append(("iql", c.training_terrains, None, seed, iql))
+                jobs += [("iql", (t,), t, seed, iql) for t in c.training_terrains]
+            jobs += [("bc", (t,), t, seed, bc) for seed in c.train_seeds for t in c.training_terrains]
+            tasks = [_TrainJob(str(self.out), self._seeds, algo, terrains,
+                               str(self._policy_dir("general" if dir_t is None else algo, dir_t, seed)), seed, settings,
+                               _job_threads(self.workers, len(jobs)))
+                     for algo, terrains, dir_t, seed, settings in jobs]
+            run_tasks(_run_train_job, tasks, self.workers, "policies (BC, IQL, general IQL)",
+                      on_result=lambda m: self.log(f"  {m}"), start_method="forkserver")
             return {}
 
         return self._stage("policies", key, run)
 
     def finetune(self) -> dict:
-        from ..learning import FinetuneConfig, finetune, load_agent
-
         c = self.cfg
         key = {"policies": self.hashes["policies"], "rounds": c.finetune_rounds}
 
         def run(folder: Path) -> dict:
+            jobs = []  # held-out terrains first: their episodes are the slowest to simulate
             for seed in c.train_seeds:
-                jobs = [("iql", t, t) for t in c.training_terrains]
-                jobs += [("general", None, t) for t in c.training_terrains + c.held_out_terrains]
-                for kind, src_terrain, terrain in jobs:
-                    agent, enc, _ = load_agent(self._policy_dir(kind, src_terrain, seed))
-                    offline = ([ep for t in c.training_terrains for ep in self.episodes(t)] if kind == "general"
-                               else self.episodes(terrain))
-                    if terrain in c.held_out_terrains:
-                        offline = offline + self.episodes(terrain, "scripted")  # its z_demo comes from these
-                    dest = self._policy_dir(f"{kind}_finetuned", terrain, seed)
-                    if dest.exists():
-                        shutil.rmtree(dest)  # fine-tuning does not resume inside a run: start it again
-                    self.log(f"  fine-tune {kind} on {terrain}, seed {seed}")
-                    finetune(agent, _online_collector(terrain, seed), offline, terrain, dest,
-                             FinetuneConfig(rounds=c.finetune_rounds, seed=seed), encoders=enc, progress=True)
+                jobs += [("general", None, t, seed) for t in c.held_out_terrains]
+                jobs += [("general", None, t, seed) for t in c.training_terrains]
+                jobs += [("iql", t, t, seed) for t in c.training_terrains]
+            tasks = [_FinetuneJob(str(self.out), self._seeds, kind, str(self._policy_dir(kind, src, seed)), terrain,
+                                  c.training_terrains, terrain in c.held_out_terrains,
+                                  str(self._policy_dir(f"{kind}_finetuned", terrain, seed)), seed, c.finetune_rounds,
+                                  _job_threads(self.workers, len(jobs)))
+                     for kind, src, terrain, seed in jobs]
+            run_tasks(_run_finetune_job, tasks, self.workers, "fine-tuning (online IQL)",
+                      on_result=lambda m: self.log(f"  {m}"), start_method="forkserver")
             return {}
 
         return self._stage("finetune", key, run)
@@ -282,34 +271,35 @@ class Pipeline:
         return np.asarray(z1).tolist(), [str(t) for t in t1], probe
 
     def evaluate(self) -> dict:
-        from .evaluate import episode_trials, eval_seeds, evaluate
+        from .evaluate import episode_trials, eval_seeds, evaluate_cells
 
         c = self.cfg
         key = {"finetune": self.hashes["finetune"], "trials": c.eval_trials}
 
         def run(folder: Path) -> dict:
-            cells: dict = {}
-            seeds = eval_seeds(c.eval_trials)
+            runs: dict = {}  # (terrain, method, train seed) -> (terrain, policy spec, train seed)
             for terrain in c.training_terrains + c.held_out_terrains:
-                row = cells.setdefault(terrain, {})
                 z = self._z_demo(terrain)
-                row["vertical_downward"] = evaluate(terrain, {"kind": "baseline", "name": "vertical_downward"},
-                                                    seeds, self.workers, f"{terrain}: vertical_downward")
-                if terrain in c.training_terrains:
-                    row["demos_scripted"] = episode_trials(self.episodes(terrain, "scripted"))
-                    if c.teleop_episodes:
-                        row["demos_teleop"] = episode_trials(self.episodes(terrain, "teleop"))
+                runs[(terrain, "vertical_downward", None)] = (terrain, {"kind": "baseline",
+                                                                        "name": "vertical_downward"}, None)
                 methods = [("general", None), ("general_finetuned", terrain)]
                 if terrain in c.training_terrains:
                     methods = [("bc", terrain), ("iql", terrain), ("iql_finetuned", terrain)] + methods
                 for method, dir_terrain in methods:
-                    trials = []
                     for s in c.train_seeds:
-                        spec = {"kind": "checkpoint", "path": str(self._policy_dir(method, dir_terrain, s)),
-                                "z_demo": z}
-                        trials += evaluate(terrain, spec, seeds, self.workers, f"{terrain}: {method} seed {s}",
-                                           train_seed=s)
-                    row[method] = trials
+                        path = str(self._policy_dir(method, dir_terrain, s))
+                        runs[(terrain, method, s)] = (terrain, {"kind": "checkpoint", "path": path, "z_demo": z}, s)
+            trials = evaluate_cells(runs, eval_seeds(c.eval_trials), self.workers, "evaluate (every cell)")
+            cells: dict = {}
+            for terrain in c.training_terrains + c.held_out_terrains:
+                row = cells.setdefault(terrain, {})
+                if terrain in c.training_terrains:
+                    row["demos_scripted"] = episode_trials(self.episodes(terrain, "scripted"))
+                    if c.teleop_episodes:
+                        row["demos_teleop"] = episode_trials(self.episodes(terrain, "teleop"))
+            for (terrain, method, _), tr in trials.items():  # seeds of one method in order: seed 0's trials first
+                cells[terrain].setdefault(method, []).extend(tr)
+            cells = {t: dict(sorted(row.items(), key=lambda kv: METHODS.index(kv[0]))) for t, row in cells.items()}
             write_json_atomic(folder / "cells.json", cells)
             return {"cells": str(folder / "cells.json")}
 
@@ -385,6 +375,102 @@ class Pipeline:
         rep = self.report(films)
         self.wall["total"] = time.perf_counter() - t0
         return rep
+
+
+def _episodes_of(out: Path, seeds: dict, terrain: str, source: str | None = None) -> list:
+    """The run's staged episodes of `terrain` whose seeds the config asked for (`seeds[(terrain, source)]`)."""
+    from ..data.store import staged_episodes
+
+    sources = ("scripted", "teleop") if source is None else (source,)
+    return [ep for s in sources for ep in staged_episodes(Path(out) / "data", terrain, s)
+            if ep.seed in seeds.get((terrain, s), ())]
+
+
+def _job_threads(workers: int, jobs: int) -> int:
+    """Torch threads per job: the cores divided among the jobs that run at once.
+
+    Two one-thread jobs on two cores beat one two-thread job after another: a 256-wide
+    update is too small to split well, and a two-thread update stalls whenever the
+    other core is taken (this machine's hypervisor took ~40% of its CPU time at times).
+    """
+    return max(1, (os.cpu_count() or 1) // max(1, min(workers, jobs)))
+
+
+@contextmanager
+def _torch_threads(n: int):
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+@dataclass(frozen=True)
+class _TrainJob:
+    """One offline training, picklable: the worker loads its episodes and the frozen encoders itself."""
+
+    out: str
+    seeds: dict  # (terrain, source) -> episode seeds of this config
+    algo: str  # iql | bc
+    terrains: tuple[str, ...]  # one terrain, or all training terrains (the general policy)
+    dest: str
+    seed: int
+    settings: dict  # IQLConfig / BCConfig fields
+    threads: int
+
+
+def _run_train_job(job: _TrainJob) -> str:
+    from ..learning import BCConfig, IQLConfig, load_encoders, train_bc, train_iql
+
+    t0 = time.perf_counter()
+    with _torch_threads(job.threads):
+        eps = [ep for t in job.terrains for ep in _episodes_of(Path(job.out), job.seeds, t)]
+        enc = load_encoders(Path(job.out) / "encoders" / "encoders")
+        if job.algo == "iql":
+            train_iql(eps, job.dest, IQLConfig(seed=job.seed, **job.settings), encoders=enc)
+        else:
+            train_bc(eps, job.dest, BCConfig(seed=job.seed, **job.settings), encoders=enc)
+    name = "general iql" if len(job.terrains) > 1 else job.algo
+    return f"{name} on {', '.join(job.terrains)}, seed {job.seed}: {time.perf_counter() - t0:.0f} s"
+
+
+@dataclass(frozen=True)
+class _FinetuneJob:
+    """Online fine-tuning of one offline policy on one terrain, picklable like `_TrainJob`."""
+
+    out: str
+    seeds: dict
+    kind: str  # iql (per terrain) | general
+    source: str  # the offline policy's run folder
+    terrain: str
+    training_terrains: tuple[str, ...]
+    held_out: bool
+    dest: str
+    seed: int
+    rounds: int
+    threads: int
+
+
+def _run_finetune_job(job: _FinetuneJob) -> str:
+    from ..learning import FinetuneConfig, finetune, load_agent
+
+    t0 = time.perf_counter()
+    out = Path(job.out)
+    with _torch_threads(job.threads):
+        agent, enc, _ = load_agent(job.source)
+        offline = ([ep for t in job.training_terrains for ep in _episodes_of(out, job.seeds, t)]
+                   if job.kind == "general" else _episodes_of(out, job.seeds, job.terrain))
+        if job.held_out:
+            offline = offline + _episodes_of(out, job.seeds, job.terrain, "scripted")  # its z_demo comes from these
+        dest = Path(job.dest)
+        if dest.exists():
+            shutil.rmtree(dest)  # fine-tuning does not resume inside a run: start it again
+        finetune(agent, _online_collector(job.terrain, job.seed), offline, job.terrain, dest,
+                 FinetuneConfig(rounds=job.rounds, seed=job.seed), encoders=enc)
+    return f"fine-tuned {job.kind} on {job.terrain}, seed {job.seed}: {time.perf_counter() - t0:.0f} s"
 
 
 def _online_collector(terrain: str, seed: int):
