@@ -454,3 +454,14 @@ def test_no_results_file_and_bad_json(tmp_path):
     (tmp_path / "results.json").write_text("{not json")
     with pytest.raises(ResultsError, match="not valid JSON"):
         load_results(tmp_path)
+
+
+def test_wall_time_total_counts_each_stage_once_and_shows_steal():
+    from excavrl.experiments.report import _wall_rows
+
+    results = {"wall_time_s": {"data": 10.0, "train": 20.0, "total_before_report": 31.0, "total": 35.0},
+               "cpu_share_by_stage": {"data": {"steal_fraction": 0.25}, "train": None}, "peak_rss_MB": None}
+    rows = dict(_wall_rows(results))
+    assert rows["total (stages before the report)"].startswith("31.0 s")  # not the sum of the totals too
+    assert "25% of CPU time stolen" in rows["data"] and "stolen" not in rows["train"]
+    assert "total" not in rows and rows["peak RSS"] == "not measured"

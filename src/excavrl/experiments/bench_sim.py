@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from ..runtime.parallel import progress_bar
-from ..runtime.provenance import versions, write_json_atomic
+from ..runtime.provenance import CPUShare, versions, write_json_atomic
 
 
 def _bench_one(terrain: str, episodes: int, queue) -> None:
@@ -79,6 +79,7 @@ def _run(terrain: str, episodes: int, queue) -> None:
 def bench_sim(terrains: list[str], episodes: int, json_path: str | None) -> dict:
     ctx = mp.get_context("spawn")
     rows = []
+    share = CPUShare()
     with progress_bar() as progress:
         bar = progress.add_task("bench sim", total=len(terrains))
         for t in terrains:
@@ -89,7 +90,7 @@ def bench_sim(terrains: list[str], episodes: int, json_path: str | None) -> dict
             p.join()
             progress.advance(bar)
     report = {"terrains": {r["terrain"]: r for r in rows}, "versions": versions(),
-              "goal_realtime_factor": 5.0, "goal_peak_rss_MB": 300.0}
+              "goal_realtime_factor": 5.0, "goal_peak_rss_MB": 300.0, "cpu_share": share.result()}
     if json_path:
         write_json_atomic(json_path, report)
     return report

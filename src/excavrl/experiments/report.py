@@ -422,9 +422,18 @@ def _json_block(obj) -> str:
 
 
 def _wall_rows(results: dict) -> list[tuple[str, str]]:
-    rows = [(stage, f"{s:.1f} s ({s / 60:.1f} min)") for stage, s in results["wall_time_s"].items()]
-    total = sum(results["wall_time_s"].values())
-    rows.append(("total", f"{total:.1f} s ({total / 3600:.2f} h)"))
+    """One row per stage (with the share of CPU time the host stole, where measured), then the total."""
+    wall = results["wall_time_s"]
+    share = results.get("cpu_share_by_stage") or {}
+    stages = {k: v for k, v in wall.items() if not k.startswith("total")}
+
+    def stolen(stage: str) -> str:
+        f = (share.get(stage) or {}).get("steal_fraction")
+        return "" if f is None else f"; {f:.0%} of CPU time stolen by the host"
+
+    rows = [(stage, f"{s:.1f} s ({s / 60:.1f} min){stolen(stage)}") for stage, s in stages.items()]
+    total = wall.get("total_before_report", sum(stages.values()))
+    rows.append(("total (stages before the report)", f"{total:.1f} s ({total / 60:.1f} min)"))
     rss = results["peak_rss_MB"]
     rows.append(("peak RSS", "not measured" if rss is None else f"{rss:.0f} MB"))
     return rows

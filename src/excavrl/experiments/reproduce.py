@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ..runtime.parallel import default_workers, run_tasks
-from ..runtime.provenance import versions, write_json_atomic
+from ..runtime.provenance import CPUShare, versions, write_json_atomic
 from ..terrains import get_terrain
 
 METHODS = ("vertical_downward", "demos_scripted", "demos_teleop", "bc", "iql", "iql_finetuned", "general",
@@ -93,9 +93,9 @@ PRESETS = {
     # The README's main job: every table and figure, on the two terrains fast enough for
     # minutes (sand 5x, wood blocks ~1x real time). No held-out terrain: fragmented rocks
     # run at ~0.15x real time, and its cells alone took ~12 min (measured); see "standard".
-    "quick": ReproduceConfig("quick", ("sand", "wood_blocks"), (), scripted_episodes=6,
-                             teleop_episodes=3, demo_k=3, train_seeds=(0,), encoder_steps=200, iql_steps=1500,
-                             bc_steps=1500, finetune_rounds=2, eval_trials=3),
+    "quick": ReproduceConfig("quick", ("sand", "wood_blocks"), (), scripted_episodes=10,
+                             teleop_episodes=3, demo_k=3, train_seeds=(0,), encoder_steps=200, iql_steps=3000,
+                             bc_steps=3000, finetune_rounds=2, eval_trials=3),
     # The quick preset plus the unseen fragmented rocks (the held-out claim), ~25 min here.
     "standard": ReproduceConfig("standard", ("sand", "wood_blocks"), ("fragmented_rocks",), scripted_episodes=6,
                                 teleop_episodes=3, demo_k=3, train_seeds=(0,), encoder_steps=200, iql_steps=1500,
@@ -127,6 +127,7 @@ class Pipeline:
     log: callable = print
     wall: dict = field(default_factory=dict)
     hashes: dict = field(default_factory=dict)
+    cpu_share: dict = field(default_factory=dict)  # per stage: CPU time the hypervisor stole while it ran
 
     # --------------------------------------------------------------- stage bookkeeping
     def _stage(self, name: str, key: dict, fn, folder_key: dict | None = None) -> dict:
@@ -145,6 +146,7 @@ class Pipeline:
             if record.get("hash") == h:
                 self.log(f"stage {name}: up to date (inputs {h}), skipped")
                 self.wall[name] = record.get("wall_s", 0.0)
+                self.cpu_share[name] = record.get("cpu_share")
                 return record
             self.log(f"stage {name}: its inputs changed, running it again")
             marker.unlink()
@@ -153,10 +155,11 @@ class Pipeline:
         folder.mkdir(parents=True, exist_ok=True)
         (folder / ".inputs").write_text(fh)
         self.log(f"stage {name}: running")
-        t0 = time.perf_counter()
+        t0, share = time.perf_counter(), CPUShare()
         outputs = fn(folder)
-        record = {"hash": h, "wall_s": time.perf_counter() - t0, "outputs": outputs}
+        record = {"hash": h, "wall_s": time.perf_counter() - t0, "cpu_share": share.result(), "outputs": outputs}
         self.wall[name] = record["wall_s"]
+        self.cpu_share[name] = record["cpu_share"]
         write_json_atomic(marker, record)
         return record
 
@@ -355,6 +358,7 @@ class Pipeline:
             "z_demo": {"points": z_points, "terrains": z_terrains, "probe_accuracy": probe} if z_points else None,
             "filmstrips": films.get("filmstrips", {}),
             "wall_time_s": dict(self.wall),
+            "cpu_share_by_stage": dict(self.cpu_share),
             "peak_rss_MB": _peak_rss_mb(),
             "stage_hashes": dict(self.hashes),
         }

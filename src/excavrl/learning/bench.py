@@ -44,6 +44,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..runtime.provenance import CPUShare
 from .iql import (
     Batch,
     IQLAgent,
@@ -276,6 +277,7 @@ def bench_train(threads: int = 2, updates: int = 200, repeats: int = 5, stacked:
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(threads)
     load_before = os.getloadavg()
+    share = CPUShare()
     try:
         buffer = _buffer(seed)
         steps: dict[str, Callable[[], None]] = {}
@@ -359,6 +361,7 @@ def bench_train(threads: int = 2, updates: int = 200, repeats: int = 5, stacked:
             "fastest": max(variants, key=lambda n: variants[n]["updates_per_s"]),
             "training_uses": "agent_fused_adam", "compile_error": compile_error,
             "load_average_before": list(load_before), "load_average_after": list(os.getloadavg()),
+            "cpu_share": share.result(),
             "cpu_count": os.cpu_count(), "torch": torch.__version__,
         }
     finally:

@@ -27,6 +27,38 @@ def versions() -> dict:
     return out
 
 
+class CPUShare:
+    """How much of the machine a timed section really had: CPU time stolen by the hypervisor.
+
+    On a shared virtual machine the same code runs at very different speeds (measured
+    here: matmul 43-148 GFLOP/s in consecutive runs, with up to ~40% of CPU time stolen).
+    Every timing this package writes carries the steal fraction of its interval, so a
+    slow number can be told apart from a slow host. Linux `/proc/stat`; None elsewhere.
+    """
+
+    def __init__(self):
+        self.start = _cpu_ticks()
+
+    def result(self) -> dict:
+        end = _cpu_ticks()
+        if self.start is None or end is None:
+            return {"steal_fraction": None, "busy_fraction": None}
+        d = [b - a for a, b in zip(self.start, end, strict=True)]
+        total = sum(d[:8]) or 1  # user nice system idle iowait irq softirq steal
+        return {"steal_fraction": d[7] / total, "busy_fraction": (total - d[3] - d[4] - d[7]) / total}
+
+
+def _cpu_ticks() -> list[int] | None:
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+    except OSError:
+        return None
+    if not fields or fields[0] != "cpu" or len(fields) < 9:
+        return None
+    return [int(x) for x in fields[1:9]]
+
+
 def write_atomic(path: str | Path, data: str | bytes, fsync: bool = False) -> Path:
     """Write text or bytes to a unique temporary name beside `path`, then rename over it.
 

@@ -1,0 +1,35 @@
+"""Runtime helpers: the CPU-share measurement every timing carries, and atomic writes."""
+
+import pytest
+
+from excavrl.runtime import provenance
+from excavrl.runtime.provenance import CPUShare, write_atomic
+
+
+def test_cpu_share_reads_steal_from_proc_stat(monkeypatch):
+    # user nice system idle iowait irq softirq steal, before and after
+    ticks = iter([[100, 0, 10, 500, 0, 0, 0, 40], [160, 0, 20, 580, 0, 0, 0, 80]])
+    monkeypatch.setattr(provenance, "_cpu_ticks", lambda: next(ticks))
+    share = CPUShare().result()
+    assert share["steal_fraction"] == pytest.approx(40 / 190)  # 60 + 10 + 80 idle + 40 steal
+    assert share["busy_fraction"] == pytest.approx(70 / 190)  # our work, steal excluded
+
+
+def test_cpu_share_is_none_without_proc_stat(monkeypatch):
+    monkeypatch.setattr(provenance, "_cpu_ticks", lambda: None)
+    assert CPUShare().result() == {"steal_fraction": None, "busy_fraction": None}
+
+
+def test_cpu_share_on_this_machine_is_a_fraction():
+    share = CPUShare()
+    sum(i * i for i in range(200_000))
+    f = share.result()["steal_fraction"]
+    assert f is None or 0.0 <= f <= 1.0
+
+
+def test_write_atomic_leaves_no_partial_file_on_error(tmp_path):
+    target = tmp_path / "a.json"
+    write_atomic(target, "old")
+    with pytest.raises(TypeError):
+        write_atomic(target, 12345)  # neither str nor bytes: fails before the rename
+    assert target.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["a.json"]
