@@ -91,15 +91,17 @@ PRESETS = {
                             train_seeds=(0,), encoder_steps=20, iql_steps=60, bc_steps=60, finetune_rounds=1,
                             eval_trials=1, filmstrips=True),
     # The README's main job: every table and figure, on the two terrains fast enough for
-    # minutes (sand 5x, wood blocks ~1x real time). No held-out terrain: fragmented rocks
-    # run at ~0.15x real time, and its cells alone took ~12 min (measured); see "standard".
+    # minutes (sand ~3x, wood blocks ~1x real time). No held-out terrain: fragmented rocks
+    # run at ~0.04x real time (check-sim), minutes per episode; see "standard".
     "quick": ReproduceConfig("quick", ("sand", "wood_blocks"), (), scripted_episodes=10,
                              teleop_episodes=3, demo_k=3, train_seeds=(0,), encoder_steps=200, iql_steps=3000,
                              bc_steps=3000, finetune_rounds=2, eval_trials=3),
-    # The quick preset plus the unseen fragmented rocks (the held-out claim), ~25 min here.
-    "standard": ReproduceConfig("standard", ("sand", "wood_blocks"), ("fragmented_rocks",), scripted_episodes=6,
-                                teleop_episodes=3, demo_k=3, train_seeds=(0,), encoder_steps=200, iql_steps=1500,
-                                bc_steps=1500, finetune_rounds=2, eval_trials=3),
+    # Enough data and training for the learning claims on the two fast training terrains,
+    # plus the unseen fragmented rocks (~0.04x real time: its 5 demos, fine-tuning and
+    # evaluation are most of the ~1 h here).
+    "standard": ReproduceConfig("standard", ("sand", "wood_blocks"), ("fragmented_rocks",), scripted_episodes=30,
+                                teleop_episodes=6, demo_k=5, train_seeds=(0,), encoder_steps=500, iql_steps=5000,
+                                bc_steps=5000, finetune_rounds=5, eval_trials=5),
     # The paper's scale.
     "paper": ReproduceConfig("paper", ("sand", "pea_pebbles", "marble_chips", "red_mulch", "wood_blocks"),
                              ("fragmented_rocks",), scripted_episodes=100, teleop_episodes=20, demo_k=10,
