@@ -97,9 +97,10 @@ PRESETS = {
                              teleop_episodes=3, demo_k=3, train_seeds=(0,), encoder_steps=200, iql_steps=3000,
                              bc_steps=3000, finetune_rounds=2, eval_trials=3),
     # Enough data and training for the learning claims on the two fast training terrains,
-    # plus the unseen fragmented rocks (~0.04x real time: its 5 demos, fine-tuning and
-    # evaluation are most of the ~1 h here).
-    "standard": ReproduceConfig("standard", ("sand", "wood_blocks"), ("fragmented_rocks",), scripted_episodes=30,
+    # with red mulch as the unseen terrain: fragmented rocks (~0.04x real time, ~3 min per
+    # episode here) would make its 5 demos, fine-tuning and evaluation an hour on their
+    # own; mulch (~0.3x) keeps the held-out claim measurable in a sitting. Rocks: "paper".
+    "standard": ReproduceConfig("standard", ("sand", "wood_blocks"), ("red_mulch",), scripted_episodes=30,
                                 teleop_episodes=6, demo_k=5, train_seeds=(0,), encoder_steps=500, iql_steps=5000,
                                 bc_steps=5000, finetune_rounds=5, eval_trials=5),
     # The paper's scale.
