@@ -312,9 +312,7 @@ class Pipeline:
         return self._stage("evaluate", key, run)
 
     def filmstrips(self) -> dict:
-        from ..learning import load_policy
         from .evaluate import eval_seeds
-        from .render import render_episode
 
         c = self.cfg
         key = {"finetune": self.hashes["finetune"], "enabled": c.filmstrips}
@@ -324,20 +322,22 @@ class Pipeline:
             if not c.filmstrips:
                 return {"filmstrips": strips}
             seed = eval_seeds(1)[0]
+            tasks = []
             for terrain in c.training_terrains + c.held_out_terrains:
                 learned = ("iql", terrain) if terrain in c.training_terrains else ("general_finetuned", terrain)
-                policy = load_policy(self._policy_dir(learned[0], learned[1], c.train_seeds[0]),
-                                     z_demo=np.asarray(self._z_demo(terrain), np.float32))
-                strips[terrain] = {}
-                for name, pol in (("vertical_downward", "vertical_downward"), ("iql", policy)):
-                    path = folder / f"{terrain}_{name}.png"
-                    self.log(f"  filmstrip {terrain} {name}")
-                    try:
-                        render_episode(terrain, pol, str(path), seed)
-                    except RuntimeError as exc:  # no OpenGL here: the report notes the missing pictures
-                        self.log(f"  no filmstrips: {exc}")
-                        return {"filmstrips": strips, "error": str(exc)}
-                    strips[terrain][name] = str(path.relative_to(self.out))
+                spec = {"kind": "checkpoint", "path": str(self._policy_dir(*learned, c.train_seeds[0])),
+                        "z_demo": self._z_demo(terrain)}
+                tasks += [(terrain, "vertical_downward", {"kind": "baseline", "name": "vertical_downward"},
+                           str(folder / f"{terrain}_vertical_downward.png"), seed),
+                          (terrain, "iql", spec, str(folder / f"{terrain}_iql.png"), seed)]
+            # One episode per worker at a time: rendering every frame is the slow part.
+            done = run_tasks(_filmstrip_job, tasks, self.workers, "filmstrips", start_method="forkserver")
+            errors = [err for _, _, err in done if err]
+            if errors:  # no OpenGL here: the report notes the missing pictures
+                self.log(f"  no filmstrips: {errors[0]}")
+                return {"filmstrips": {}, "error": errors[0]}
+            for (terrain, name, _, path, _), _ in zip(tasks, done, strict=True):
+                strips.setdefault(terrain, {})[name] = str(Path(path).relative_to(self.out))
             return {"filmstrips": strips}
 
         return self._stage("filmstrips", key, run)
@@ -478,6 +478,19 @@ def _run_finetune_job(job: _FinetuneJob) -> str:
         finetune(agent, _online_collector(job.terrain, job.seed), offline, job.terrain, dest,
                  FinetuneConfig(rounds=job.rounds, seed=job.seed), encoders=enc)
     return f"fine-tuned {job.kind} on {job.terrain}, seed {job.seed}: {time.perf_counter() - t0:.0f} s"
+
+
+def _filmstrip_job(task: tuple) -> tuple[str, str, str | None]:
+    """Render one penetration to a filmstrip PNG; (terrain, name, error or None)."""
+    from .evaluate import build_policy
+    from .render import render_episode
+
+    terrain, name, spec, path, seed = task
+    try:
+        render_episode(terrain, build_policy(spec), path, seed)
+    except RuntimeError as exc:
+        return terrain, name, str(exc)
+    return terrain, name, None
 
 
 def _online_collector(terrain: str, seed: int):
