@@ -67,3 +67,24 @@ def test_tiny_pipeline_end_to_end_resumes_after_an_interruption(tmp_path):
     html = (tmp_path / "report.html").read_text()
     assert "data:image/png;base64," in html and len(report["claims"]) == 6
     assert (tmp_path / "report.md").read_text().count("|") > 20
+
+
+def test_evaluate_cells_returns_each_cells_trials_in_seed_order(monkeypatch):
+    from excavrl.experiments import evaluate as ev
+
+    ran = []
+
+    def fake_trial(task):
+        terrain, spec, seed = task
+        ran.append(task)
+        return {"terrain": terrain, "seed": seed, "policy": spec["name"], "train_seed": None}
+
+    monkeypatch.setattr(ev, "_trial", fake_trial)
+    cells = {("sand", "a", 0): ("sand", {"name": "a"}, 0), ("wood_blocks", "b", 1): ("wood_blocks", {"name": "b"}, 1)}
+    out = ev.evaluate_cells(cells, [7, 8, 9], workers=1)
+    assert len(ran) == 6  # one queue for every trial of every cell
+    assert [t["seed"] for t in out[("sand", "a", 0)]] == [7, 8, 9]
+    assert {t["policy"] for t in out[("wood_blocks", "b", 1)]} == {"b"}
+    assert {t["train_seed"] for t in out[("wood_blocks", "b", 1)]} == {1}
+    assert ev.evaluate("sand", {"name": "a"}, [3], workers=1, train_seed=2)[0] == {
+        "terrain": "sand", "seed": 3, "policy": "a", "train_seed": 2}
