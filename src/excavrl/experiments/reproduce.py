@@ -440,7 +440,7 @@ def _run_train_job(job: _TrainJob) -> str:
             train_iql(eps, job.dest, IQLConfig(seed=job.seed, **job.settings), encoders=enc)
         else:
             train_bc(eps, job.dest, BCConfig(seed=job.seed, **job.settings), encoders=enc)
-    name = "general iql" if len(job.terrains) > 1 else job.algo
+    name = "general iql" if Path(job.dest).parent.parent.name == "general" else job.algo
     return f"{name} on {', '.join(job.terrains)}, seed {job.seed}: {time.perf_counter() - t0:.0f} s"
 
 
