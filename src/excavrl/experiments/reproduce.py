@@ -216,13 +216,13 @@ class Pipeline:
         def run(folder: Path) -> dict:
             jobs = []  # IQL first: the longest jobs start first, so the pool's tail is short
             for seed in c.train_seeds:
-                jobs.append(("iql", c.training_terrains, None, seed, iql))
-                jobs += [("iql", (t,), t, seed, iql) for t in c.training_terrains]
-            jobs += [("bc", (t,), t, seed, bc) for seed in c.train_seeds for t in c.training_terrains]
-            tasks = [_TrainJob(str(self.out), self._seeds, algo, terrains,
-                               str(self._policy_dir("general" if dir_t is None else algo, dir_t, seed)), seed, settings,
+                jobs.append(("general", None, seed))
+                jobs += [("iql", t, seed) for t in c.training_terrains]
+            jobs += [("bc", t, seed) for seed in c.train_seeds for t in c.training_terrains]
+            tasks = [_TrainJob(str(self.out), self._seeds, kind, c.training_terrains if t is None else (t,),
+                               str(self._policy_dir(kind, t, seed)), seed, bc if kind == "bc" else iql,
                                _job_threads(self.workers, len(jobs)))
-                     for algo, terrains, dir_t, seed, settings in jobs]
+                     for kind, t, seed in jobs]
             run_tasks(_run_train_job, tasks, self.workers, "policies (BC, IQL, general IQL)",
                       on_result=lambda m: self.log(f"  {m}"), start_method="forkserver")
             return {}
@@ -421,8 +421,8 @@ class _TrainJob:
 
     out: str
     seeds: dict  # (terrain, source) -> episode seeds of this config
-    algo: str  # iql | bc
-    terrains: tuple[str, ...]  # one terrain, or all training terrains (the general policy)
+    kind: str  # iql | bc (one terrain) | general (IQL on all training terrains)
+    terrains: tuple[str, ...]
     dest: str
     seed: int
     settings: dict  # IQLConfig / BCConfig fields
@@ -436,12 +436,11 @@ def _run_train_job(job: _TrainJob) -> str:
     with _torch_threads(job.threads):
         eps = [ep for t in job.terrains for ep in _episodes_of(Path(job.out), job.seeds, t)]
         enc = load_encoders(Path(job.out) / "encoders" / "encoders")
-        if job.algo == "iql":
-            train_iql(eps, job.dest, IQLConfig(seed=job.seed, **job.settings), encoders=enc)
-        else:
+        if job.kind == "bc":
             train_bc(eps, job.dest, BCConfig(seed=job.seed, **job.settings), encoders=enc)
-    name = "general iql" if Path(job.dest).parent.parent.name == "general" else job.algo
-    return f"{name} on {', '.join(job.terrains)}, seed {job.seed}: {time.perf_counter() - t0:.0f} s"
+        else:
+            train_iql(eps, job.dest, IQLConfig(seed=job.seed, **job.settings), encoders=enc)
+    return f"{job.kind} on {', '.join(job.terrains)}, seed {job.seed}: {time.perf_counter() - t0:.0f} s"
 
 
 @dataclass(frozen=True)
