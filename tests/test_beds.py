@@ -67,3 +67,33 @@ def test_tampered_arrays_fail_the_checksum(tmp_cache):
     np.savez(path, **arrays)
     with pytest.raises(BedCacheError, match="checksum"):
         load_bed(path, spec, CFG, 6)
+
+
+def test_rotational_inertia_scale_acts_in_episode_scenes_only_and_keeps_the_bed_key():
+    import dataclasses
+
+    import mujoco
+
+    from excavrl.scene.bucket import ImpedanceGains
+    from excavrl.scene.builder import build_scene
+    from excavrl.terrains.particles import sample_shapes
+
+    scaled = dataclasses.replace(get_terrain("wood_blocks"), rotational_inertia_scale=3.0)
+    plain = dataclasses.replace(scaled, rotational_inertia_scale=1.0)
+    cfg = SceneConfig()
+    shapes = sample_shapes(scaled, 3, np.random.default_rng(0))
+    pos = np.array([[-0.05, 0.0, 0.04], [0.0, 0.0, 0.04], [0.05, 0.0, 0.04]])
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (3, 1))
+    slab = cfg.slab_width_m(scaled.mean_size_m)
+    scene = build_scene(cfg, ImpedanceGains(), scaled, shapes, pos, quat, slab, active_center_x=0.0)
+    m = scene.model
+    for i in range(3):
+        b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"p{i}")
+        adr = m.body_dofadr[b]
+        np.testing.assert_allclose(m.dof_armature[adr:adr + 6], 2.0 * m.body_inertia[b].max())
+    settling = build_scene(cfg, ImpedanceGains(), scaled, shapes, pos, quat, slab, with_bucket=False)
+    assert settling.dof_armature.max() == 0.0  # inertia does not move a static equilibrium
+    assert bed_path(scaled, cfg, 0) == bed_path(plain, cfg, 0)
+    assert scaled.content_hash() != plain.content_hash()  # but it is other episode physics
+    with pytest.raises(ValueError, match="rotational_inertia_scale"):
+        dataclasses.replace(plain, rotational_inertia_scale=0.5)

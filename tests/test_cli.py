@@ -92,3 +92,18 @@ def test_check_sim_resumes_from_its_episode_log(tmp_path):
     second = json.loads(out.read_text())["terrains"]["sand"]
     first.pop("realtime_factor"), second.pop("realtime_factor")  # wall time differs
     assert second == first  # the re-run episodes reproduce the lost ones exactly
+
+
+def test_check_sim_reruns_episodes_logged_with_other_physics(tmp_path):
+    out = tmp_path / "check.json"
+    args = ["check-sim", "--terrain", "sand", "--episodes", "1", "--random-episodes", "0",
+            "--workers", "1", "--json", str(out)]
+    assert runner.invoke(app, args).exit_code == 0
+    log = tmp_path / "check.json.episodes.jsonl"
+    rows = [json.loads(line) for line in log.read_text().splitlines()]
+    stale = dict(rows[0], sim_key="another-physics", episode_return=123.0)
+    log.write_text("\n".join(json.dumps(r) for r in [stale] + rows[1:]) + "\n")
+    assert runner.invoke(app, args).exit_code == 0
+    rerun = [json.loads(line) for line in log.read_text().splitlines()][-1]
+    assert rerun["task_key"] == stale["task_key"] and rerun["sim_key"] == rows[0]["sim_key"]
+    assert rerun["episode_return"] == rows[0]["episode_return"]

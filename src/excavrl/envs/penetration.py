@@ -5,7 +5,8 @@ Version history
         still changes with calibration, recorded in each terrain's spec_version and the
         scene config saved beside every result. 2026-12-13: a bottom particle is frozen
         only if it also stays below the teeth's target plane; pea pebbles v2 (rolling
-        resistance).
+        resistance); wood blocks and red mulch scale their particles' rotational inertia
+        x2 in episodes (their content hash changes, their cached beds do not).
 
 Observation (9 float32): c = (x, z, pitch) of the wrist relative to the origin pose
 (m, m, rad); their velocities (m/s, m/s, rad/s); the estimated terrain wrench

@@ -8,7 +8,9 @@ fixed action sequence gives different outcomes on different beds.
 
 from __future__ import annotations
 
+import hashlib
 import json
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +40,16 @@ def _episode(task) -> dict:
     out["task_key"] = _task_key(task)
     out.pop("depth_trace_m")
     out["fixed"] = fixed
+    out["sim_key"] = sim_key(terrain)
     return out
+
+
+@cache
+def sim_key(terrain: str) -> str:
+    """Names the physics an episode ran with (terrain spec and env config): a resumed
+    log reuses only the episodes of the physics it runs now."""
+    payload = {"spec": get_terrain(terrain).content_hash(), "env": PenetrationConfig(terrain=terrain).to_dict()}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def _bed(task) -> int:
@@ -65,7 +76,8 @@ def _run_resumable(tasks: list, workers: int, json_path: str | None) -> list[dic
     """Run the episodes, appending each finished one to `<json>.episodes.jsonl`.
 
     A killed run loses only the episodes in flight: running the same command again
-    reads the log and runs only what is missing (a torn last line is ignored).
+    reads the log and runs only what is missing (a torn last line is ignored, and so
+    is an episode of other physics: see `sim_key`).
     """
     if not json_path:
         return run_tasks(_episode, tasks, workers, "check-sim episodes")
@@ -77,7 +89,8 @@ def _run_resumable(tasks: list, workers: int, json_path: str | None) -> list[dic
                 row = json.loads(line)
             except json.JSONDecodeError:
                 continue
-            done[row["task_key"]] = row
+            if row.get("sim_key") == sim_key(row["terrain"]):
+                done[row["task_key"]] = row
     todo = [t for t in tasks if _task_key(t) not in done]
     log.parent.mkdir(parents=True, exist_ok=True)
     torn = log.exists() and log.stat().st_size > 0 and not log.read_bytes().endswith(b"\n")

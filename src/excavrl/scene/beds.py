@@ -77,7 +77,7 @@ def _checksum(arrays: dict[str, np.ndarray]) -> str:
 
 
 def _config_key(spec: TerrainSpec, cfg: SceneConfig) -> str:
-    payload = json.dumps({"spec": spec.content_hash(), "scene": cfg.bed_dict(),
+    payload = json.dumps({"spec": spec.content_hash(episode_fields=False), "scene": cfg.bed_dict(),
                           "format": BED_FORMAT_VERSION}, sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()[:12]
 

@@ -147,6 +147,23 @@ class Scene:
     gains: ImpedanceGains
 
 
+def scale_rotational_inertia(spec: mujoco.MjSpec, compiled: mujoco.MjModel, scale: float) -> None:
+    """Give each dynamic particle's free joint an armature of (scale - 1) x its largest
+    principal moment of inertia (read from `compiled`, a compile of `spec`).
+
+    Armature adds to every axis alike, so the rotational inertia grows by an isotropic
+    term (frame-independent) and the mass by the same number in kg (< 0.1% here).
+    Why: with soft contacts at 1 ms steps, light particles squeezed between the bucket
+    and their neighbours were spun up to 50-90 rad/s (docs/physics.md, 'Terrains').
+    """
+    if scale == 1.0:
+        return
+    for j in spec.joints:
+        if j.name.startswith("pj"):
+            b = mujoco.mj_name2id(compiled, mujoco.mjtObj.mjOBJ_BODY, "p" + j.name[2:])
+            j.armature = (scale - 1.0) * float(compiled.body_inertia[b].max())
+
+
 def build_scene(cfg: SceneConfig, gains: ImpedanceGains, terrain: TerrainSpec,
                 shapes: ParticleShapes | None, pos: np.ndarray | None, quat: np.ndarray | None,
                 slab_width_m: float, active_center_x: float | None = None,
@@ -182,6 +199,7 @@ def build_scene(cfg: SceneConfig, gains: ImpedanceGains, terrain: TerrainSpec,
     add_camera(spec, 0.0 if active_center_x is None else active_center_x, cfg.fill_height_m)
     # Compile once to learn the bucket's mass, then add the impedance actuators.
     probe = spec.compile()
+    scale_rotational_inertia(spec, probe, terrain.rotational_inertia_scale)
     bid = mujoco.mj_name2id(probe, mujoco.mjtObj.mjOBJ_BODY, "bucket")
     mass = float(probe.body_mass[bid])
     ipos = probe.body_ipos[bid]

@@ -105,6 +105,7 @@ register(TerrainSpec(
     density_kg_m3=650.0,  # wet bark solid density 500-800
     friction=0.85,  # fibrous bark 0.6-0.9
     solref_timeconst_s=0.008,  # softer: light thin strips are stiff-contact unstable at 1 ms
+    rotational_inertia_scale=2.0,  # light strips spun up to 37 rad/s in plunges at 1x
     physical_size_range_m=(0.020, 0.050),
     sources="Bark density 500-800 kg/m^3 (USDA Wood Handbook); friction 0.6-0.9.",
 ))
@@ -120,6 +121,7 @@ register(TerrainSpec(
     density_kg_m3=550.0,  # beech/pine 450-700
     friction=0.4,  # planed wood on wood 0.3-0.5
     solref_timeconst_s=0.006,  # light blocks: 4 ms gave spurious spin-ups
+    rotational_inertia_scale=2.0,  # at 1x blocks still spun up to 90 rad/s (one left the tray)
     physical_size_range_m=(0.020, 0.050),
     sources="Wood density 450-700 kg/m^3; wood-on-wood friction 0.3-0.5 (USDA Wood Handbook).",
 ))

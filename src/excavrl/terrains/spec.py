@@ -19,7 +19,10 @@ ShapeKind = Literal["capsule", "box", "hull"]
 _SHAPES = ("capsule", "box", "hull")
 # Fields added after beds were first cached, with the value that reproduces the old
 # physics: left out of the content hash at that value, so existing caches stay valid.
-_ADDED_LATER = {"rolling_friction_m": 0.0}
+_ADDED_LATER = {"rolling_friction_m": 0.0, "rotational_inertia_scale": 1.0}
+# Fields that act only during an episode, never while a bed settles (inertia does not
+# move a static equilibrium): left out of the bed cache key.
+EPISODE_ONLY_FIELDS = ("rotational_inertia_scale",)
 
 
 def _check_range(name: str, value: tuple[float, float], low: float, high: float) -> None:
@@ -51,6 +54,10 @@ class TerrainSpec:
     # contact instead of 3.
     rolling_friction_m: float = 0.0
     solref_timeconst_s: float = 0.004  # contact stiffness time constant (>= 2 timesteps)
+    # Rotational inertia scaling (DEM practice for quasi-static flow): during episodes every
+    # particle's rotational inertia gains (scale - 1) x its largest principal moment on each
+    # axis, so light particles pinched by the bucket are not spun up by the soft contacts.
+    rotational_inertia_scale: float = 1.0
     solref_dampratio: float = 1.0  # contact damping ratio (1 = critical)
     physical_size_range_m: tuple[float, float] = (0.0, 0.0)  # the real material's sizes
     # --- resistive force theory continuum (model == "rft") --------------------------
@@ -99,6 +106,9 @@ class TerrainSpec:
             if not 0.0 <= self.rolling_friction_m <= 0.01:
                 raise ValueError(f"TerrainSpec.rolling_friction_m={self.rolling_friction_m} is invalid: "
                                  "expected 0..0.01 m (0 = no rolling resistance).")
+            if not 1.0 <= self.rotational_inertia_scale <= 10.0:
+                raise ValueError(f"TerrainSpec.rotational_inertia_scale={self.rotational_inertia_scale} is "
+                                 "invalid: expected 1..10 (1 = the solid's own inertia).")
             if not 0.0 < self.solref_timeconst_s <= 0.1:
                 raise ValueError(
                     f"TerrainSpec.solref_timeconst_s={self.solref_timeconst_s} is invalid: "
@@ -129,8 +139,10 @@ class TerrainSpec:
     def to_dict(self) -> dict:
         return asdict(self)
 
-    def content_hash(self) -> str:
-        """Hash of every physical field: a changed spec never reuses an old cached bed."""
-        payload = {k: v for k, v in self.to_dict().items() if k not in ("description", "sources")
+    def content_hash(self, episode_fields: bool = True) -> str:
+        """Hash of every physical field; `episode_fields=False` leaves out those that do not
+        shape a settled bed (the bed cache key: a changed spec never reuses an old bed)."""
+        skip = ("description", "sources") + (() if episode_fields else EPISODE_ONLY_FIELDS)
+        payload = {k: v for k, v in self.to_dict().items() if k not in skip
                    and not (k in _ADDED_LATER and v == _ADDED_LATER[k])}
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
