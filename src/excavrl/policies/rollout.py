@@ -36,11 +36,11 @@ class EpisodeResult:
 
 def run_episode(env, policy, seed: int, actions: np.ndarray | None = None,
                 frames: list | None = None, reset_options: dict | None = None,
-                max_steps: int | None = None) -> EpisodeResult:
+                max_steps: int | None = None, on_step=None) -> EpisodeResult:
     """Roll out `policy` (or a fixed `actions` sequence) from `env.reset(seed=seed)`.
 
     `max_steps` cuts the episode short (for pictures); the result then reports the
-    state at the cut.
+    state at the cut. `on_step()` is called after every agent step (to watch the state).
     """
     base = env.unwrapped
     t0 = time.perf_counter()
@@ -60,6 +60,8 @@ def run_episode(env, policy, seed: int, actions: np.ndarray | None = None,
             obs, r, term, trunc, info = env.step(policy.act(obs))
         step += 1
         total += r
+        if on_step is not None:
+            on_step()
         forces.append(float(np.hypot(info["wrench"][0], info["wrench"][1])))
         depths.append(info["depth_m"])
         if frames is not None:
