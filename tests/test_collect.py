@@ -60,3 +60,18 @@ def test_sigkill_mid_collection_then_resume(tmp_path):
         assert sum(len(e.actions) for e in ds.iterate_episodes()) == sum(e.length for e in episodes)
     finally:
         del os.environ["MINARI_DATASETS_PATH"]
+
+
+def test_episodes_of_another_demonstrator_version_are_never_mixed_in(tmp_path, monkeypatch):
+    from excavrl.policies.operator import SimulatedOperator
+
+    req = [CollectionRequest("sand", "teleop", 1)]
+    collect(req, tmp_path, workers=1)
+    (ep,) = store.staged_episodes(tmp_path, "sand", "teleop")
+    assert ep.meta["demonstrator_version"] == SimulatedOperator.version
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    monkeypatch.setattr(SimulatedOperator, "version", SimulatedOperator.version + 1)
+    more = [CollectionRequest("sand", "teleop", 2)]
+    with pytest.raises(ValueError, match=r"demonstrator version \d+; this excavrl's teleop demonstrator is version"):
+        collect(more, tmp_path, workers=1)
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before  # nothing touched

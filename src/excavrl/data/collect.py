@@ -69,6 +69,18 @@ def paper_requests(base_seed: int = 0) -> list[CollectionRequest]:
     return [CollectionRequest(t, s, n, base_seed) for t in TRAINING_TERRAINS for s, n in PAPER_PRESET.items()]
 
 
+def _check_demonstrator_version(staged: list, req: CollectionRequest, dd) -> None:
+    """Refuse to add episodes of this demonstrator to episodes another version recorded."""
+    want = make_source_policy(req.source).version
+    other = sorted({ep.meta.get("demonstrator_version", 1) for ep in staged} - {want})
+    if other:
+        raise ValueError(
+            f"{dd.root}: the staged {req.terrain}/{req.source} episodes were recorded by demonstrator "
+            f"version {', '.join(map(str, other))}; this excavrl's {req.source} demonstrator is version "
+            f"{want}. Collect into another --data-dir, or remove {dd.root}/staging/{req.terrain}/{req.source} "
+            "to re-collect them.")
+
+
 def collect(requests: list[CollectionRequest], data_dir=None, workers: int | None = None) -> dict:
     """Collect what is missing for every request, then sync the Minari datasets.
 
@@ -81,7 +93,9 @@ def collect(requests: list[CollectionRequest], data_dir=None, workers: int | Non
         raise ValueError(f"workers={workers} must be >= 1.")
     tasks = []
     for req in requests:
-        have = {ep.seed for ep in staged_episodes(dd, req.terrain, req.source)}
+        staged = staged_episodes(dd, req.terrain, req.source)
+        _check_demonstrator_version(staged, req, dd)
+        have = {ep.seed for ep in staged}
         tasks += [(req.terrain, req.source, s, str(dd.root)) for s in req.seeds() if s not in have]
     # Longest terrains first keeps both workers busy to the end.
     tasks.sort(key=lambda t: get_terrain(t[0]).model == "rft")

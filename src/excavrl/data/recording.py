@@ -45,6 +45,8 @@ def record_episode(env, policy, seed: int, source: str, reset_options: dict | No
     for attr in ("skill",):
         if hasattr(policy, attr):
             meta[attr] = float(getattr(policy, attr))
+    if hasattr(policy, "version"):
+        meta["demonstrator_version"] = int(policy.version)
     done = False
     while not done:
         a = policy.act(obs)

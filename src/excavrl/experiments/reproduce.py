@@ -175,12 +175,14 @@ class Pipeline:
         reqs += [CollectionRequest(t, "teleop", c.teleop_episodes, c.data_seed)
                  for t in c.training_terrains if c.teleop_episodes]
         reqs += [CollectionRequest(t, "scripted", c.demo_k, c.data_seed) for t in c.held_out_terrains]
-        key = {"requests": [dataclasses.asdict(r) for r in reqs], "sim": _sim_key(c)}
+        key = {"requests": [dataclasses.asdict(r) for r in reqs], "sim": _sim_key(c),
+               "demonstrators": _demonstrator_versions()}
         self._seeds = {(r.terrain, r.source): set(r.seeds()) for r in reqs}
         # More or fewer episodes keep the ones collected (episodes are selected by seed);
         # other physics or seeds clear the folder.
         return self._stage("data", key, lambda folder: {"collect": _jsonable(collect(reqs, folder, self.workers))},
-                           folder_key={"sim": key["sim"], "data_seed": c.data_seed})
+                           folder_key={"sim": key["sim"], "data_seed": c.data_seed,
+                                       "demonstrators": key["demonstrators"]})
 
     def episodes(self, terrain: str, source: str | None = None) -> list:
         """This config's episodes of `terrain` (its seeds only), scripted and teleop unless `source`."""
@@ -515,6 +517,12 @@ def _sim_key(c: ReproduceConfig) -> dict:
 
     return {t: {"spec": get_terrain(t).content_hash(), "env": PenetrationConfig(terrain=t).to_dict()}
             for t in c.training_terrains + c.held_out_terrains}
+
+
+def _demonstrator_versions() -> dict:
+    from ..data.collect import make_source_policy
+
+    return {src: make_source_policy(src).version for src in ("scripted", "teleop")}
 
 
 def _peak_rss_mb() -> float:

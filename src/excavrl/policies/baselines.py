@@ -51,6 +51,7 @@ class Scripted:
 
     name = "scripted"
     raw_velocity = False
+    version = 1  # bump when the rules change: a collection never mixes two versions
 
     def __init__(self, rules: ScriptedRules = ScriptedRules()):
         self.rules = rules

@@ -37,6 +37,11 @@ import numpy as np
 
 from ..primitives import PARAMETER_HIGH, VELOCITY_LIMITS
 
+# Bump when the operator's behaviour changes: its episodes record it, and a collection
+# never mixes episodes of two versions (excavrl.data.collect). 2: bold after a stall,
+# easing off near the comfort force, wiggle turning when blocked sideways.
+OPERATOR_VERSION = 2
+
 
 @dataclass(frozen=True)
 class OperatorModel:
@@ -60,7 +65,7 @@ class OperatorModel:
     min_push_fraction: float = 0.5  # caution never slows the push below this share of the first
     stall_progress_m: float = 0.003  # a push that got less deeper than this stalled
     boldness_N: float = 6.0  # comfort raised per stalled push ...
-    comfort_max_N: float = 65.0  # ... up to this (Table 1's F_lim_z range tops out at 70 N)
+    comfort_max_N: float = 55.0  # ... up to this (Table 1's F_lim_z range tops out at 70 N)
     wiggle_growth: float = 1.25  # wiggle amplitude factor per stalled push ...
     wiggle_max_m: float = 0.026  # ... up to this (Table 1's largest d_lim_x is 0.03 m)
 
@@ -87,6 +92,7 @@ class SimulatedOperator:
 
     name = "teleop"
     raw_velocity = True
+    version = OPERATOR_VERSION
 
     def __init__(self, model: OperatorModel = OperatorModel()):
         self.model = model
@@ -127,6 +133,7 @@ class SimulatedOperator:
                 self.stalls += 1
                 self.comfort = min(self.comfort + m.boldness_N, m.comfort_max_N)
                 self.wiggle_amp = min(self.wiggle_amp * m.wiggle_growth, m.wiggle_max_m)
+                self.rotates = True  # and tries rocking the bucket, as the scripted rotate does
             else:
                 self.push_speed = max(self.push_speed * m.caution_per_scare, self.min_push_speed)
             self.depth_at_last_scare = max(self.depth_at_last_scare, depth)
