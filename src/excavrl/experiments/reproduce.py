@@ -27,13 +27,12 @@ import os
 import resource
 import shutil
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ..runtime.parallel import default_workers, run_tasks
+from ..runtime.parallel import default_workers, run_tasks, torch_threads
 from ..runtime.provenance import CPUShare, versions, write_json_atomic
 from ..terrains import get_terrain
 
@@ -405,18 +404,6 @@ def _job_threads(workers: int, jobs: int) -> int:
     return max(1, (os.cpu_count() or 1) // max(1, min(workers, jobs)))
 
 
-@contextmanager
-def _torch_threads(n: int):
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 @dataclass(frozen=True)
 class _TrainJob:
     """One offline training, picklable: the worker loads its episodes and the frozen encoders itself."""
@@ -435,7 +422,7 @@ def _run_train_job(job: _TrainJob) -> str:
     from ..learning import BCConfig, IQLConfig, load_encoders, train_bc, train_iql
 
     t0 = time.perf_counter()
-    with _torch_threads(job.threads):
+    with torch_threads(job.threads):
         eps = [ep for t in job.terrains for ep in _episodes_of(Path(job.out), job.seeds, t)]
         enc = load_encoders(Path(job.out) / "encoders" / "encoders")
         if job.kind == "bc":
@@ -467,7 +454,7 @@ def _run_finetune_job(job: _FinetuneJob) -> str:
 
     t0 = time.perf_counter()
     out = Path(job.out)
-    with _torch_threads(job.threads):
+    with torch_threads(job.threads):
         agent, enc, _ = load_agent(job.source)
         offline = ([ep for t in job.training_terrains for ep in _episodes_of(out, job.seeds, t)]
                    if job.kind == "general" else _episodes_of(out, job.seeds, job.terrain))

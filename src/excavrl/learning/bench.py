@@ -44,6 +44,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..runtime.parallel import torch_threads
 from ..runtime.provenance import CPUShare
 from .iql import (
     Batch,
@@ -274,95 +275,96 @@ def bench_train(threads: int = 2, updates: int = 200, repeats: int = 5, stacked:
     `stacked` for the several-agents-per-update variant, `compile` adds torch.compile
     (10-90 s of compilation on 2 cores), `only` keeps just the named variants.
     """
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(threads)
+    with torch_threads(threads):
+        return _bench_train(threads, updates, repeats, stacked, compile, seed, only)
+
+
+def _bench_train(threads: int, updates: int, repeats: int, stacked: tuple[int, ...], compile: bool, seed: int,
+                 only: tuple[str, ...] | None) -> dict:
     load_before = os.getloadavg()
     share = CPUShare()
-    try:
-        buffer = _buffer(seed)
-        steps: dict[str, Callable[[], None]] = {}
-        agents_per_step: dict[str, int] = {}
-        exact: dict[str, bool] = {}
-        compile_s = None
-        for name, adam in (("eager", "for-loop"), ("eager_foreach_adam", "foreach"), ("eager_fused_adam", "fused")):
-            ref = ReferenceIQL(_agent("fused", seed), adam=adam)
-            steps[name] = lambda ref=ref: ref.update(buffer.sample(BATCH))
-        for name, adam in (("agent_for_loop_adam", "for-loop"), ("agent_foreach_adam", "foreach"),
-                           ("agent_fused_adam", "fused")):
-            agent = _agent(adam, seed)
-            steps[name] = lambda agent=agent: agent.update(buffer.sample(BATCH))
-        compile_error = None
-        if compile:
-            agent = _agent("fused", seed, compile=True)
-            update = agent.update
-            t = time.perf_counter()
-            try:
-                for _ in range(3):
-                    update(buffer.sample(BATCH))
-            except Exception as exc:  # no C++ toolchain, an unsupported op: report, do not fail the bench
-                compile_error = f"{type(exc).__name__}: {exc}"[:300]
-            else:
-                compile_s = time.perf_counter() - t
-                steps["agent_compiled"] = lambda: update(buffer.sample(BATCH))
-        agent = _agent("fused", seed)
-        steps["agent_bf16_matmul"] = _Bf16Matmul(lambda: agent.update(buffer.sample(BATCH)))
-        for e in stacked:
-            ens = StackedIQL(e, OBS_DIM, ACT_DIM, IQLConfig(seed=seed))
+    buffer = _buffer(seed)
+    steps: dict[str, Callable[[], None]] = {}
+    agents_per_step: dict[str, int] = {}
+    exact: dict[str, bool] = {}
+    compile_s = None
+    for name, adam in (("eager", "for-loop"), ("eager_foreach_adam", "foreach"), ("eager_fused_adam", "fused")):
+        ref = ReferenceIQL(_agent("fused", seed), adam=adam)
+        steps[name] = lambda ref=ref: ref.update(buffer.sample(BATCH))
+    for name, adam in (("agent_for_loop_adam", "for-loop"), ("agent_foreach_adam", "foreach"),
+                       ("agent_fused_adam", "fused")):
+        agent = _agent(adam, seed)
+        steps[name] = lambda agent=agent: agent.update(buffer.sample(BATCH))
+    compile_error = None
+    if compile:
+        agent = _agent("fused", seed, compile=True)
+        update = agent.update
+        t = time.perf_counter()
+        try:
+            for _ in range(3):
+                update(buffer.sample(BATCH))
+        except Exception as exc:  # no C++ toolchain, an unsupported op: report, do not fail the bench
+            compile_error = f"{type(exc).__name__}: {exc}"[:300]
+        else:
+            compile_s = time.perf_counter() - t
+            steps["agent_compiled"] = lambda: update(buffer.sample(BATCH))
+    agent = _agent("fused", seed)
+    steps["agent_bf16_matmul"] = _Bf16Matmul(lambda: agent.update(buffer.sample(BATCH)))
+    for e in stacked:
+        ens = StackedIQL(e, OBS_DIM, ACT_DIM, IQLConfig(seed=seed))
 
-            def stacked_step(ens=ens, e=e) -> None:
-                idx = torch.randint(len(buffer), (e * BATCH,), generator=buffer.generator)
-                b = buffer.split(buffer.data.index_select(0, idx))
-                ens.update(*(x.reshape(e, BATCH, *x.shape[1:]) for x in b))
+        def stacked_step(ens=ens, e=e) -> None:
+            idx = torch.randint(len(buffer), (e * BATCH,), generator=buffer.generator)
+            b = buffer.split(buffer.data.index_select(0, idx))
+            ens.update(*(x.reshape(e, BATCH, *x.shape[1:]) for x in b))
 
-            steps[f"stacked_{e}"] = stacked_step
-            agents_per_step[f"stacked_{e}"] = e
-        if only is not None:
-            unknown = sorted(set(only) - set(steps))
-            if unknown:
-                raise ValueError(f"bench_train: unknown variant(s) {', '.join(unknown)}; valid: {', '.join(steps)}.")
-            steps = {name: step for name, step in steps.items() if name in only}
-        for name in steps:
-            exact[name] = name != "agent_bf16_matmul"
-            agents_per_step.setdefault(name, 1)
-        for step in steps.values():  # warm-up: allocator, first-call paths
-            for _ in range(10):
-                step()
-        wall: dict[str, list[float]] = {name: [] for name in steps}
-        cpu: dict[str, list[float]] = {name: [] for name in steps}
-        peaks = []
-        for _ in range(repeats):
-            peaks.append(matmul_peak_gflops())
-            for name, step in steps.items():
-                e = agents_per_step[name]
-                w, c = _time(step, max(20, updates // e))
-                wall[name].append(e * w)
-                cpu[name].append(e * c)
-        peak = max(peaks)
-        variants = {}
-        for name in steps:
+        steps[f"stacked_{e}"] = stacked_step
+        agents_per_step[f"stacked_{e}"] = e
+    if only is not None:
+        unknown = sorted(set(only) - set(steps))
+        if unknown:
+            raise ValueError(f"bench_train: unknown variant(s) {', '.join(unknown)}; valid: {', '.join(steps)}.")
+        steps = {name: step for name, step in steps.items() if name in only}
+    for name in steps:
+        exact[name] = name != "agent_bf16_matmul"
+        agents_per_step.setdefault(name, 1)
+    for step in steps.values():  # warm-up: allocator, first-call paths
+        for _ in range(10):
+            step()
+    wall: dict[str, list[float]] = {name: [] for name in steps}
+    cpu: dict[str, list[float]] = {name: [] for name in steps}
+    peaks = []
+    for _ in range(repeats):
+        peaks.append(matmul_peak_gflops())
+        for name, step in steps.items():
             e = agents_per_step[name]
-            flops = update_flops(name)
-            best = max(wall[name])
-            variants[name] = {
-                "updates_per_s": best, "updates_per_s_median": statistics.median(wall[name]),
-                "updates_per_cpu_s": max(cpu[name]), "gflop_per_update": flops / 1e9,
-                "gflops": best * flops / 1e9, "fraction_of_peak": best * flops / 1e9 / peak,
-                "agents_per_update": e, "exact": exact[name],
-            }
-        if compile_s is not None:
-            variants["agent_compiled"]["compile_s"] = compile_s
-        single = [n for n in variants if variants[n]["agents_per_update"] == 1 and variants[n]["exact"]] or [None]
-        return {
-            "threads": threads, "batch_size": BATCH, "obs_dim": OBS_DIM, "act_dim": ACT_DIM, "hidden": [256, 256],
-            "updates_per_window": updates, "windows": repeats,
-            "matmul_peak_gflops": peak, "matmul_peak_gflops_median": statistics.median(peaks),
-            "variants": variants,
-            "fastest_exact_single_agent": max(single, key=lambda n: variants[n]["updates_per_s"] if n else 0),
-            "fastest": max(variants, key=lambda n: variants[n]["updates_per_s"]),
-            "training_uses": "agent_fused_adam", "compile_error": compile_error,
-            "load_average_before": list(load_before), "load_average_after": list(os.getloadavg()),
-            "cpu_share": share.result(),
-            "cpu_count": os.cpu_count(), "torch": torch.__version__,
+            w, c = _time(step, max(20, updates // e))
+            wall[name].append(e * w)
+            cpu[name].append(e * c)
+    peak = max(peaks)
+    variants = {}
+    for name in steps:
+        e = agents_per_step[name]
+        flops = update_flops(name)
+        best = max(wall[name])
+        variants[name] = {
+            "updates_per_s": best, "updates_per_s_median": statistics.median(wall[name]),
+            "updates_per_cpu_s": max(cpu[name]), "gflop_per_update": flops / 1e9,
+            "gflops": best * flops / 1e9, "fraction_of_peak": best * flops / 1e9 / peak,
+            "agents_per_update": e, "exact": exact[name],
         }
-    finally:
-        torch.set_num_threads(previous_threads)
+    if compile_s is not None:
+        variants["agent_compiled"]["compile_s"] = compile_s
+    single = [n for n in variants if variants[n]["agents_per_update"] == 1 and variants[n]["exact"]] or [None]
+    return {
+        "threads": threads, "batch_size": BATCH, "obs_dim": OBS_DIM, "act_dim": ACT_DIM, "hidden": [256, 256],
+        "updates_per_window": updates, "windows": repeats,
+        "matmul_peak_gflops": peak, "matmul_peak_gflops_median": statistics.median(peaks),
+        "variants": variants,
+        "fastest_exact_single_agent": max(single, key=lambda n: variants[n]["updates_per_s"] if n else 0),
+        "fastest": max(variants, key=lambda n: variants[n]["updates_per_s"]),
+        "training_uses": "agent_fused_adam", "compile_error": compile_error,
+        "load_average_before": list(load_before), "load_average_after": list(os.getloadavg()),
+        "cpu_share": share.result(),
+        "cpu_count": os.cpu_count(), "torch": torch.__version__,
+    }

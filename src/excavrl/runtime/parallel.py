@@ -10,6 +10,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 from collections.abc import Callable, Iterable
+from contextlib import contextmanager
 
 from rich.progress import (
     BarColumn,
@@ -69,3 +70,16 @@ def run_tasks(fn: Callable, tasks: Iterable, workers: int, description: str,
                         on_result(r)
                     progress.advance(bar)
     return results
+
+
+@contextmanager
+def torch_threads(n: int):
+    """Run the block with `n` torch threads, then restore the count (parallel jobs share cores)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
