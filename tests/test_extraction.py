@@ -95,3 +95,24 @@ def test_replaying_extracted_actions_follows_the_recorded_path_on_sand():
     # The comparison covers most of each episode (a replay that creeps deeper near a
     # stall may reach the target sooner: seed 102 after 47 of 69 recorded steps).
     assert all(e["common_steps"] >= min(e["recorded_steps"] + 1, 40) for e in errors)
+
+
+def test_operator_grows_bolder_when_caution_gets_it_nowhere_and_careful_after_progress():
+    m = OperatorModel(skill_range=(1.0, 1.0))  # expert: one-step delay
+    op = SimulatedOperator(m)
+    op.reset(np.random.default_rng(3))
+    comfort0, push0 = op.comfort, op.push_speed
+    loud = np.zeros(9, np.float32)
+    loud[7] = 200.0  # far above any comfort, and the bucket never gets deeper (z = 0)
+    for _ in range(40):
+        op.act(loud)
+    assert op.stalls >= 3 and op.scares == op.stalls
+    assert op.comfort == max(comfort0, m.comfort_max_N) and op.rotates  # bolder, never more timid
+    assert op.push_speed == push0  # stalling never slows it down
+    op.reset(np.random.default_rng(3))
+    for k in range(40):  # a loud push that keeps getting deeper: caution, never below the floor
+        deeper = loud.copy()
+        deeper[1] = -0.004 * k
+        op.act(deeper)
+    assert op.scares > op.stalls
+    assert m.min_push_fraction * push0 - 1e-12 <= op.push_speed < push0

@@ -19,8 +19,8 @@ retry    push again. A back-off after a push that got somewhere makes the operat
          first speed), as people are after a scare; a back-off after a push that
          stalled (less than `stall_progress_m` deeper than the previous back-off)
          makes it bolder instead: it accepts `boldness_N` more force, up to
-         `comfort_max_N`, and wiggles wider, as people do when caution gets them
-         nowhere. Without the bold branch, operators whose comfort sat below the force
+         `comfort_max_N`, wiggles wider and starts rocking the bucket in pitch, as
+         people do when caution gets them nowhere. Without the bold branch, operators whose comfort sat below the force
          the terrain needs at depth spiralled into ever slower, earlier back-offs and
          stalled at 1-2 cm (sand: 6 of 12 operators, 12-17 back-offs each).
 Per episode a skill in [0, 1] is drawn: skill scales the push speed, the comfort
@@ -131,7 +131,7 @@ class SimulatedOperator:
             depth = -float(obs[1])
             if depth - self.depth_at_last_scare < m.stall_progress_m:
                 self.stalls += 1
-                self.comfort = min(self.comfort + m.boldness_N, m.comfort_max_N)
+                self.comfort = max(self.comfort, min(self.comfort + m.boldness_N, m.comfort_max_N))
                 self.wiggle_amp = min(self.wiggle_amp * m.wiggle_growth, m.wiggle_max_m)
                 self.rotates = True  # and tries rocking the bucket, as the scripted rotate does
             else:
