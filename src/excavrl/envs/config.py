@@ -95,3 +95,9 @@ class PenetrationConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def physics_payload(terrain: str) -> dict:
+    """What names the physics of an episode on `terrain`: its spec's content hash and the
+    env config. Results of different payloads are never mixed (check-sim, the pipeline)."""
+    return {"spec": get_terrain(terrain).content_hash(), "env": PenetrationConfig(terrain=terrain).to_dict()}

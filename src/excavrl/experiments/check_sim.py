@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..envs import PenetrationConfig
+from ..envs.config import physics_payload
 from ..policies.baselines import make_policy
 from ..policies.rollout import run_episode
 from ..runtime.parallel import env_for, run_tasks
@@ -48,8 +49,7 @@ def _episode(task) -> dict:
 def sim_key(terrain: str) -> str:
     """Names the physics an episode ran with (terrain spec and env config): a resumed
     log reuses only the episodes of the physics it runs now."""
-    payload = {"spec": get_terrain(terrain).content_hash(), "env": PenetrationConfig(terrain=terrain).to_dict()}
-    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+    return hashlib.sha256(json.dumps(physics_payload(terrain), sort_keys=True).encode()).hexdigest()[:16]
 
 
 def _bed(task) -> int:

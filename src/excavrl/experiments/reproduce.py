@@ -500,10 +500,9 @@ def _online_collector(terrain: str, seed: int):
 
 
 def _sim_key(c: ReproduceConfig) -> dict:
-    from ..envs.config import PenetrationConfig
+    from ..envs.config import physics_payload
 
-    return {t: {"spec": get_terrain(t).content_hash(), "env": PenetrationConfig(terrain=t).to_dict()}
-            for t in c.training_terrains + c.held_out_terrains}
+    return {t: physics_payload(t) for t in c.training_terrains + c.held_out_terrains}
 
 
 def _demonstrator_versions() -> dict:
