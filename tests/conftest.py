@@ -1,11 +1,17 @@
+import atexit
 import os
+import shutil
 import tempfile
 
 import pytest
 
-# Beds are cached per test session (a fresh folder unless the caller provides one), so
-# tests never read a user's cache and each particle terrain settles at most once.
-os.environ.setdefault("EXCAVRL_CACHE_DIR", tempfile.mkdtemp(prefix="excavrl-test-beds-"))
+# Beds are cached per test session (a fresh folder, removed at exit, unless the caller
+# provides one), so tests never read a user's cache and each particle terrain settles at
+# most once.
+if "EXCAVRL_CACHE_DIR" not in os.environ:
+    _session_beds = tempfile.mkdtemp(prefix="excavrl-test-beds-")
+    atexit.register(shutil.rmtree, _session_beds, ignore_errors=True)
+    os.environ["EXCAVRL_CACHE_DIR"] = _session_beds
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 

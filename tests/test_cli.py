@@ -22,10 +22,14 @@ def test_episode_smoke_and_unknown_terrain_exit_code():
     assert bad.exit_code == 2 and "Valid terrains" in bad.output
 
 
+def _check_sim_on_sand(out, episodes: int, random_episodes: int = 0) -> list[str]:
+    return ["check-sim", "--terrain", "sand", "--episodes", str(episodes), "--random-episodes",
+            str(random_episodes), "--workers", "1", "--json", str(out)]
+
+
 def test_check_sim_writes_the_json_report(tmp_path):
     out = tmp_path / "check.json"
-    result = runner.invoke(app, ["check-sim", "--terrain", "sand", "--episodes", "1",
-                                 "--random-episodes", "1", "--workers", "1", "--json", str(out)])
+    result = runner.invoke(app, _check_sim_on_sand(out, episodes=1, random_episodes=1))
     assert result.exit_code == 0, result.output
     row = json.loads(out.read_text())["terrains"]["sand"]
     for key in ("vertical_downward_jam_rate", "scripted_success_rate", "scripted_jam_rate",
@@ -77,8 +81,7 @@ def test_render_writes_a_filmstrip(tmp_path):
 
 def test_check_sim_resumes_from_its_episode_log(tmp_path):
     out = tmp_path / "check.json"
-    args = ["check-sim", "--terrain", "sand", "--episodes", "2", "--random-episodes", "0",
-            "--workers", "1", "--json", str(out)]
+    args = _check_sim_on_sand(out, episodes=2)
     assert runner.invoke(app, args).exit_code == 0
     log = tmp_path / "check.json.episodes.jsonl"
     lines = log.read_text().splitlines()
@@ -96,8 +99,7 @@ def test_check_sim_resumes_from_its_episode_log(tmp_path):
 
 def test_check_sim_reruns_episodes_logged_with_other_physics(tmp_path):
     out = tmp_path / "check.json"
-    args = ["check-sim", "--terrain", "sand", "--episodes", "1", "--random-episodes", "0",
-            "--workers", "1", "--json", str(out)]
+    args = _check_sim_on_sand(out, episodes=1)
     assert runner.invoke(app, args).exit_code == 0
     log = tmp_path / "check.json.episodes.jsonl"
     rows = [json.loads(line) for line in log.read_text().splitlines()]
