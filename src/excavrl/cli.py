@@ -330,6 +330,39 @@ def data_check_extraction(
         console.print(f"wrote {json_path}")
 
 
+@data_app.command("compare-sources")
+def data_compare_sources(
+    terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all'.")] = "sand,wood_blocks",
+    episodes: Annotated[int, typer.Option(help="Shared seeds per terrain (each runs both demonstrators).")] = 24,
+    workers: Annotated[int, typer.Option(help="Worker processes (default: CPU cores).")] = 0,
+    json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
+) -> None:
+    """Scripted and simulated teleop demonstrators on the same beds: paired return difference."""
+    from .experiments.demonstrators import compare_sources
+    from .runtime.parallel import default_workers
+    from .runtime.provenance import versions, write_json_atomic
+
+    try:
+        names = _terrain_list(terrain)
+        report = compare_sources(names, episodes, workers or default_workers())
+    except ValueError as exc:
+        _fail(exc)
+    table = Table(title=f"demonstrators on {episodes} shared seeds (return: mean +- std)")
+    for c in ("terrain", "scripted", "teleop", "success s / t", "teleop - scripted [95% CI]", "verdict"):
+        table.add_column(c)
+    for name, r in report["terrains"].items():
+        sc, te = r["scripted"], r["teleop"]
+        low, high = r["return_difference_ci95"]
+        table.add_row(name, f"{sc['return_mean']:.1f} +- {sc['return_std']:.1f}",
+                      f"{te['return_mean']:.1f} +- {te['return_std']:.1f}",
+                      f"{sc['success_rate']:.2f} / {te['success_rate']:.2f}",
+                      f"{r['return_difference_mean']:+.1f} [{low:+.1f}, {high:+.1f}]", r["verdict"])
+    console.print(table)
+    if json_path:
+        write_json_atomic(json_path, {**report, "versions": versions()})
+        console.print(f"wrote {json_path}")
+
+
 @app.command()
 def reproduce(
     preset: Annotated[str, typer.Option(

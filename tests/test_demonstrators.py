@@ -1,0 +1,51 @@
+"""compare-sources: both demonstrators on the teleop dataset's seeds, paired per seed."""
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from excavrl.cli import app
+from excavrl.data.collect import TELEOP_SEED_OFFSET, make_source_policy
+from excavrl.data.recording import record_episode
+from excavrl.experiments.demonstrators import paired_verdict
+from excavrl.runtime.parallel import env_for
+
+
+def test_both_demonstrators_run_on_the_teleop_datasets_seeds_and_are_paired_per_seed(tmp_path):
+    out = tmp_path / "cmp.json"
+    result = CliRunner().invoke(app, ["data", "compare-sources", "--terrain", "sand", "--episodes", "2",
+                                      "--workers", "1", "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    assert "versions" in report and "verdict" in result.output
+    assert report["seeds"] == [TELEOP_SEED_OFFSET, TELEOP_SEED_OFFSET + 1]
+    row = report["terrains"]["sand"]
+    eps = {(e["source"], e["seed"]): e for e in row["episodes"]}
+    assert set(eps) == {(s, seed) for s in ("scripted", "teleop") for seed in report["seeds"]}
+    diffs = [eps["teleop", s]["return"] - eps["scripted", s]["return"] for s in report["seeds"]]
+    assert row["return_difference_mean"] == pytest.approx(sum(diffs) / 2)
+    assert row["teleop_better_on_seeds"] == sum(d > 0 for d in diffs)
+    low, high = row["return_difference_ci95"]
+    assert min(diffs) - 1e-9 <= low <= high <= max(diffs) + 1e-9
+    # The teleop side is exactly the teleop dataset's episode of that seed.
+    seed = report["seeds"][0]
+    ep = record_episode(env_for("sand"), make_source_policy("teleop"), seed=seed, source="teleop")
+    assert ep.episode_return == pytest.approx(eps["teleop", seed]["return"])
+
+
+def test_the_verdict_needs_an_interval_that_excludes_zero():
+    assert paired_verdict(1.0, 9.0) == "teleop better"
+    assert paired_verdict(-9.0, -1.0) == "scripted better"
+    assert paired_verdict(-1.0, 9.0) == "no difference"
+
+
+def test_compare_sources_refuses_a_single_seed_and_an_unknown_terrain(tmp_path):
+    runner = CliRunner()
+    out = tmp_path / "cmp.json"
+    one = runner.invoke(app, ["data", "compare-sources", "--terrain", "sand", "--episodes", "1",
+                              "--json", str(out)])
+    assert one.exit_code != 0 and "at least 2 seeds" in one.output and not out.exists()
+    bad = runner.invoke(app, ["data", "compare-sources", "--terrain", "gravel", "--episodes", "2"])
+    assert bad.exit_code != 0 and "gravel" in bad.output
+
