@@ -109,3 +109,19 @@ def test_check_sim_reruns_episodes_logged_with_other_physics(tmp_path):
     rerun = [json.loads(line) for line in log.read_text().splitlines()][-1]
     assert rerun["task_key"] == stale["task_key"] and rerun["sim_key"] == rows[0]["sim_key"]
     assert rerun["episode_return"] == rows[0]["episode_return"]
+
+
+def test_random_episodes_leave_the_terrains_force_statistics_alone():
+    from excavrl.experiments.check_sim import terrain_row
+
+    def ep(policy, force, fixed=False, unstable=False):
+        return {"policy": policy, "max_contact_force_N": force, "fixed": fixed, "unstable": unstable,
+                "episode_return": -50.0, "success": True, "jammed": False, "steps": 80, "final_depth_m": 0.05,
+                "bed": 0, "sim_time_s": 8.0, "wall_time_s": 4.0, "mujoco_warnings": 0, "n_dynamic_particles": 30}
+
+    penetrating = [ep("vertical_downward", 90.0), ep("scripted", 60.0), ep("actions", 70.0, fixed=True)]
+    row = terrain_row(penetrating)
+    with_random = terrain_row(penetrating + [ep("random", 5.0), ep("random", 3.0, unstable=True)])
+    assert row["mean_max_contact_force_N"] == with_random["mean_max_contact_force_N"] == 75.0
+    assert (with_random["random_episodes"], with_random["random_unstable_episodes"]) == (2, 1)
+    assert with_random["unstable_episodes"] == 1

@@ -119,6 +119,43 @@ def _stats(rows: list[dict]) -> dict:
     }
 
 
+def terrain_row(mine: list[dict]) -> dict:
+    """One terrain's row of the report from its logged episodes.
+
+    The mean max contact force is over the plunges and scripted episodes, the two
+    policies that penetrate: random-action episodes (the stability test) wander at a few
+    newtons and would make the hardest-terrain target depend on how many were run.
+    """
+    vd = _stats([r for r in mine if r["policy"] == "vertical_downward"])
+    sc = _stats([r for r in mine if r["policy"] == "scripted"])
+    fixed = [r for r in mine if r["fixed"]]
+    rnd = [r for r in mine if r["policy"] == "random"]
+    sim = sum(r["sim_time_s"] for r in mine)
+    wall = sum(r["wall_time_s"] for r in mine)
+    return {
+        "vertical_downward_jam_rate": vd["jam_rate"],
+        "vertical_downward_success_rate": vd["success_rate"],
+        "vertical_downward_mean_max_contact_force_N": vd["mean_max_contact_force_N"],
+        "scripted_success_rate": sc["success_rate"],
+        "scripted_jam_rate": sc["jam_rate"],
+        "scripted_mean_steps": sc["mean_steps"],
+        "scripted_return_mean": sc["return_mean"],
+        "scripted_return_std": sc["return_std"],
+        "scripted_return_std_over_abs_mean": sc["return_std"] / max(abs(sc["return_mean"]), 1e-9),
+        "mean_max_contact_force_N": float(np.mean([r["max_contact_force_N"] for r in mine
+                                                   if r["policy"] in ("vertical_downward", "scripted")])),
+        "fixed_sequence_final_depth_std_m": float(np.std([r["final_depth_m"] for r in fixed])),
+        "fixed_sequence_return_std": float(np.std([r["episode_return"] for r in fixed])),
+        "fixed_sequence_beds": sorted({r["bed"] for r in fixed}),
+        "realtime_factor": sim / max(wall, 1e-9),
+        "unstable_episodes": int(sum(r["unstable"] for r in mine)),
+        "random_episodes": len(rnd),
+        "random_unstable_episodes": int(sum(r["unstable"] for r in rnd)),
+        "mujoco_warnings": int(sum(r["mujoco_warnings"] for r in mine)),
+        "mean_dynamic_particles": float(np.mean([r["n_dynamic_particles"] for r in mine])),
+    }
+
+
 def check_sim(terrains: list[str], episodes: int, random_episodes: int, workers: int,
               json_path: str | None) -> dict:
     prepare_beds(terrains, workers)
@@ -134,35 +171,7 @@ def check_sim(terrains: list[str], episodes: int, random_episodes: int, workers:
                     "config": {"episodes": episodes, "random_episodes": per * len(terrains),
                                "env": PenetrationConfig().to_dict()}}
     for t in terrains:
-        mine = [r for r in rows if r["terrain"] == t]
-        vd = _stats([r for r in mine if r["policy"] == "vertical_downward"])
-        sc = _stats([r for r in mine if r["policy"] == "scripted"])
-        fixed = [r for r in mine if r["fixed"]]
-        rnd = [r for r in mine if r["policy"] == "random"]
-        sim = sum(r["sim_time_s"] for r in mine)
-        wall = sum(r["wall_time_s"] for r in mine)
-        report["terrains"][t] = {
-            "vertical_downward_jam_rate": vd["jam_rate"],
-            "vertical_downward_success_rate": vd["success_rate"],
-            "vertical_downward_mean_max_contact_force_N": vd["mean_max_contact_force_N"],
-            "scripted_success_rate": sc["success_rate"],
-            "scripted_jam_rate": sc["jam_rate"],
-            "scripted_mean_steps": sc["mean_steps"],
-            "scripted_return_mean": sc["return_mean"],
-            "scripted_return_std": sc["return_std"],
-            "scripted_return_std_over_abs_mean": sc["return_std"] / max(abs(sc["return_mean"]), 1e-9),
-            "mean_max_contact_force_N": float(np.mean([r["max_contact_force_N"] for r in mine
-                                                       if not r["fixed"]])),
-            "fixed_sequence_final_depth_std_m": float(np.std([r["final_depth_m"] for r in fixed])),
-            "fixed_sequence_return_std": float(np.std([r["episode_return"] for r in fixed])),
-            "fixed_sequence_beds": sorted({r["bed"] for r in fixed}),
-            "realtime_factor": sim / max(wall, 1e-9),
-            "unstable_episodes": int(sum(r["unstable"] for r in mine)),
-            "random_episodes": len(rnd),
-            "random_unstable_episodes": int(sum(r["unstable"] for r in rnd)),
-            "mujoco_warnings": int(sum(r["mujoco_warnings"] for r in mine)),
-            "mean_dynamic_particles": float(np.mean([r["n_dynamic_particles"] for r in mine])),
-        }
+        report["terrains"][t] = terrain_row([r for r in rows if r["terrain"] == t])
     report["unstable_reasons"] = sorted({r["unstable_reason"] for r in rows if r["unstable"]})
     report["targets"] = targets(report)
     if json_path:
