@@ -32,6 +32,15 @@ def _terrain_list(terrain: str) -> list[str]:
     return names
 
 
+def _write_report(json_path: str | None, report: dict) -> None:
+    """Write a command's JSON report with the versions that produced it (when --json was given)."""
+    from .runtime.provenance import versions, write_json_atomic
+
+    if json_path:
+        write_json_atomic(json_path, {**report, "versions": versions()})
+        console.print(f"wrote {json_path}")
+
+
 def _fail(exc: Exception) -> None:
     console.print(f"[red]error:[/red] {exc}")
     raise typer.Exit(2)
@@ -310,7 +319,6 @@ def data_check_extraction(
     """Replay extracted teleoperation actions on the same beds; report the bucket-path error."""
     from .data.collect import check_extraction
     from .runtime.parallel import default_workers
-    from .runtime.provenance import versions, write_json_atomic
 
     try:
         names = _terrain_list(terrain)
@@ -325,9 +333,7 @@ def data_check_extraction(
             "step_position_error_median_m", "step_position_error_p95_m",
             "episode_max_position_error_median_m", "episode_max_position_error_p95_m")])
     console.print(table)
-    if json_path:
-        write_json_atomic(json_path, {**report, "versions": versions()})
-        console.print(f"wrote {json_path}")
+    _write_report(json_path, report)
 
 
 @data_app.command("compare-sources")
@@ -340,7 +346,6 @@ def data_compare_sources(
     """Scripted and simulated teleop demonstrators on the same beds: paired return difference."""
     from .experiments.demonstrators import compare_sources
     from .runtime.parallel import default_workers
-    from .runtime.provenance import versions, write_json_atomic
 
     try:
         names = _terrain_list(terrain)
@@ -358,9 +363,7 @@ def data_compare_sources(
                       f"{sc['success_rate']:.2f} / {te['success_rate']:.2f}",
                       f"{r['return_difference_mean']:+.1f} [{low:+.1f}, {high:+.1f}]", r["verdict"])
     console.print(table)
-    if json_path:
-        write_json_atomic(json_path, {**report, "versions": versions()})
-        console.print(f"wrote {json_path}")
+    _write_report(json_path, report)
 
 
 @app.command()
@@ -558,13 +561,10 @@ def bench_train_cmd(
 ) -> None:
     """IQL gradient updates per second (batch 256) and GFLOP/s against this machine's matmul peak."""
     from .learning import bench_train
-    from .runtime.provenance import versions, write_json_atomic
 
     report = bench_train(threads=threads)
     console.print_json(json.dumps(report, default=str))
-    if json_path:
-        write_json_atomic(json_path, {**report, "versions": versions()})
-        console.print(f"wrote {json_path}")
+    _write_report(json_path, report)
 
 
 if __name__ == "__main__":  # pragma: no cover
