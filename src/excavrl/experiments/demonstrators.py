@@ -17,26 +17,26 @@ import numpy as np
 from ..data.collect import TELEOP_SEED_OFFSET, make_source_policy
 from ..policies.rollout import run_episode
 from ..runtime.parallel import env_for, run_tasks
-from .stats import bootstrap_ci
+from .evaluate import trial_metrics
+from .stats import bootstrap_ci, cell_stats
 
 SOURCES = ("scripted", "teleop")
 
 
 def _episode(task: tuple) -> dict:
     terrain, source, seed = task
-    r = run_episode(env_for(terrain), make_source_policy(source), seed)
-    return {"terrain": terrain, "source": source, "seed": seed, "return": r.episode_return,
-            "success": bool(r.success), "jammed": bool(r.jammed), "steps": r.steps,
-            "mean_contact_force_N": r.mean_contact_force_N, "max_contact_force_N": r.max_contact_force_N}
+    env = env_for(terrain)
+    r = run_episode(env, make_source_policy(source), seed)
+    return {"terrain": terrain, "source": source, **trial_metrics(r, 1.0 / env.unwrapped.config.agent_rate_hz)}
 
 
-def _source_stats(rows: list[dict]) -> dict:
-    ret = np.array([r["return"] for r in rows])
-    return {"return_mean": float(ret.mean()), "return_std": float(ret.std()),
-            "success_rate": float(np.mean([r["success"] for r in rows])),
-            "jam_rate": float(np.mean([r["jammed"] for r in rows])),
-            "mean_steps": float(np.mean([r["steps"] for r in rows])),
-            "mean_contact_force_N": float(np.mean([r["mean_contact_force_N"] for r in rows]))}
+def _source_stats(trials: list[dict]) -> dict:
+    """The evaluation's cell statistics (experiments.stats.cell_stats) a demonstrator comparison reads."""
+    cell = cell_stats(trials)
+    return {"return_mean": cell["return_mean"], "return_std": cell["return_std"],
+            "success_rate": cell["success_rate"], "jam_rate": cell["jam_rate"],
+            "mean_steps": float(np.mean([t["steps"] for t in trials])),
+            "mean_contact_force_N": cell["contact_force_mean_N"]}
 
 
 def paired_verdict(diff_low: float, diff_high: float) -> str:
