@@ -75,3 +75,41 @@ def test_episodes_of_another_demonstrator_version_are_never_mixed_in(tmp_path, m
     with pytest.raises(ValueError, match=r"demonstrator version \d+; this excavrl's teleop demonstrator is version"):
         collect(more, tmp_path, workers=1)
     assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before  # nothing touched
+
+
+def test_episodes_of_other_physics_are_never_mixed_in(tmp_path, monkeypatch):
+    """A changed halt threshold (or terrain spec, or reward) is other physics: refused, nothing touched."""
+    from excavrl.control.reflex import ReflexConfig
+    from excavrl.data import collect as collect_module
+    from excavrl.envs import PenetrationConfig
+    from excavrl.envs.config import physics_key
+
+    lower_halt = PenetrationConfig(terrain="sand", reflex=ReflexConfig(force_z_N=80.0))
+    assert physics_key("sand", lower_halt) != physics_key("sand") == physics_key("sand", PenetrationConfig("sand"))
+    collect([CollectionRequest("sand", "scripted", 1)], tmp_path, workers=1)
+    (ep,) = store.staged_episodes(tmp_path, "sand", "scripted")
+    assert ep.meta["physics_key"] == physics_key("sand")
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    monkeypatch.setattr(collect_module, "physics_key", lambda terrain: physics_key(terrain, lower_halt))
+    with pytest.raises(ValueError, match=r"recorded with other physics .* remove .*staging/sand/scripted"):
+        collect([CollectionRequest("sand", "scripted", 2)], tmp_path, workers=1)
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+
+
+def test_remove_stale_drops_only_the_pairs_another_demonstrator_recorded(tmp_path, monkeypatch):
+    """The pipeline's re-collection after an operator change keeps the scripted episodes and rebuilds the rest."""
+    from excavrl.data.collect import remove_stale
+    from excavrl.policies.operator import SimulatedOperator
+
+    reqs = [CollectionRequest("sand", "scripted", 2), CollectionRequest("sand", "teleop", 1)]
+    collect(reqs, tmp_path, workers=1)
+    scripted = {p: p.read_bytes() for p in store.DataDir(tmp_path).staging_dir("sand", "scripted").iterdir()}
+    assert remove_stale(reqs, tmp_path) == []
+    monkeypatch.setattr(SimulatedOperator, "version", SimulatedOperator.version + 1)
+    assert remove_stale(reqs, tmp_path) == ["sand/teleop"]
+    assert store.staged_episodes(tmp_path, "sand", "teleop") == []
+    assert {p: p.read_bytes() for p in store.DataDir(tmp_path).staging_dir("sand", "scripted").iterdir()} == scripted
+    collect(reqs, tmp_path, workers=1)  # re-collects the teleop episode; the combined datasets are rebuilt
+    (ep,) = store.load_episodes("excavrl/sand/teleop-v0", tmp_path)
+    assert ep.meta["demonstrator_version"] == SimulatedOperator.version
+    assert [e.source for e in store.load_episodes("excavrl/sand/all-v0", tmp_path)] == ["scripted"] * 2 + ["teleop"]

@@ -7,8 +7,9 @@ from excavrl.control.wrench import WrenchEstimator, WrenchSensorConfig
 
 def test_reflex_fires_on_any_component_above_its_threshold():
     th = ReflexConfig().thresholds()
-    assert not reflex_triggered(np.array([99.0, -99.0, 99.0]), th)
-    assert reflex_triggered(np.array([0.0, -100.5, 0.0]), th)
+    assert not reflex_triggered(np.array([99.0, -74.0, 99.0]), th)
+    assert reflex_triggered(np.array([0.0, -75.5, 0.0]), th)
+    assert reflex_triggered(np.array([100.5, 0.0, 0.0]), th)
     assert reflex_triggered(np.array([0.0, 0.0, 101.0]), th)
 
 

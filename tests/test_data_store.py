@@ -86,6 +86,8 @@ def test_round_trip_is_exact_including_infos_and_metadata(tmp_path, terrain, sou
     assert meta["excavrl_terrains"] == [terrain] and meta["excavrl_sources"] == [source]
     assert store.terrain_specs(meta) == {terrain: get_terrain(terrain)}
     assert meta["excavrl_seeds"] == [0, 3, 11]
+    assert meta["excavrl_env_configs"][terrain]["reflex"] == {"force_x_N": 100.0, "force_z_N": 75.0,
+                                                             "moment_pitch_Nm": 100.0}
     assert meta["excavrl_observation_names"] == list(OBS_NAMES)
     assert meta["excavrl_info_fields"]["wrench"] == [3] and set(INFO_FIELDS) <= set(meta["excavrl_info_fields"])
     params = meta["excavrl_action_parameters"]
@@ -134,6 +136,7 @@ def test_combined_datasets_hold_their_terrains_and_sources(tmp_path):
     meta = store.read_metadata(store.TRAINING_DATASET_ID, dd)
     assert meta["excavrl_terrains"] == ["sand", "pea_pebbles"] and set(meta["excavrl_terrain_specs"]) == {
         "sand", "pea_pebbles"}
+    assert set(meta["excavrl_env_configs"]) == {"sand", "pea_pebbles"}
     assert store.read_metadata("excavrl/sand/all-v0", dd)["excavrl_sources"] == ["scripted", "teleop"]
     assert store.list_datasets(dd) == sorted(["excavrl/sand/scripted-v0", "excavrl/sand/all-v0",
                                               "excavrl/fragmented_rocks/scripted-v0",

@@ -83,7 +83,7 @@ def test_a_plunge_toward_the_rigid_bottom_jams():
             if term or trunc:
                 break
         assert info["jammed"] and not info["success"], seed
-        assert info["max_contact_force_N"] > 100.0
+        assert info["max_contact_force_N"] > cfg.reflex.force_z_N
         assert info["depth_m"] < 0.065
 
 
@@ -107,7 +107,7 @@ def test_config_is_frozen_and_records_its_values():
     cfg = PenetrationConfig(terrain="sand")
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.horizon_steps = 3
-    assert cfg.to_dict()["reflex"]["force_z_N"] == 100.0
+    assert cfg.to_dict()["reflex"]["force_z_N"] == 75.0
     assert cfg.substeps == 100
 
 

@@ -7,7 +7,7 @@ jam rate a halt on |F| at X would give; the reflex halts on each component (F_x,
 M_pitch), and |F| >= |F_z|, so for the force-z halt of a plunge it is an upper bound
 (tight: a plunge's force is almost all F_z).
 
-    python docs/results/halt-sweep/halt_sweep.py docs/results/check-sim-20ep.json.episodes.jsonl 70,75,80,85,90,100
+    python docs/results/halt-sweep/halt_sweep.py docs/results/halt-100N/check-sim-20ep.json.episodes.jsonl 70,75,80,85,90,100
 """
 
 from __future__ import annotations

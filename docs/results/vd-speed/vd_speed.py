@@ -3,7 +3,7 @@
     python docs/results/vd-speed/vd_speed.py pea_pebbles,marble_chips 0.03 10 out.jsonl
 
 Appends one JSON line per episode to the given file and prints the jams per terrain;
-compare with the 0.02 m/s plunges of `docs/results/check-sim-20ep.json.episodes.jsonl`.
+compare with the 0.02 m/s plunges of `docs/results/halt-100N/check-sim-20ep.json.episodes.jsonl`.
 """
 
 import json

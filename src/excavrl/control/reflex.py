@@ -19,9 +19,10 @@ class ReflexConfig:
     """Upper thresholds of the halt, per component of the external wrench at the wrist."""
 
     force_x_N: float = 100.0  # 2.5x the largest sweep limit (40 N)
-    # 1.4x the largest penetrate limit (70 N). At 80 N a plunge into sand jammed too (17
-    # of 20; the paper's sand never jams), so the halt stays here (docs/physics.md).
-    force_z_N: float = 100.0
+    # 5 N above the largest penetrate limit (70 N): the level at which a straight plunge
+    # jams on the rigid terrains as the paper's does (>= 80% on 4 of 5; sand 18 of 20, as
+    # the paper's Table 2) while no scripted episode reaches it (docs/physics.md).
+    force_z_N: float = 75.0
     moment_pitch_Nm: float = 100.0  # 1.4x the largest rotate limit (70 N m)
 
     def __post_init__(self) -> None:

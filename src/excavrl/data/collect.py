@@ -11,10 +11,12 @@ run): they never hold half an episode.
 
 from __future__ import annotations
 
+import shutil
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..envs.config import physics_key
 from ..runtime.parallel import default_workers, env_for, run_tasks
 from ..terrains import TRAINING_TERRAINS, get_terrain
 from .recording import record_episode
@@ -81,6 +83,42 @@ def _check_demonstrator_version(staged: list, req: CollectionRequest, dd) -> Non
             "to re-collect them.")
 
 
+def _check_physics(staged: list, req: CollectionRequest, dd) -> None:
+    """Refuse to add episodes to ones recorded with other physics (another halt threshold,
+    terrain spec or reward): one dataset, one simulator."""
+    want = physics_key(req.terrain)
+    other = sorted({str(ep.meta.get("physics_key")) for ep in staged} - {want})
+    if other:
+        raise ValueError(
+            f"{dd.root}: the staged {req.terrain}/{req.source} episodes were recorded with other physics "
+            f"(physics key {', '.join(other)}; 'None' = recorded before excavrl stored it), this excavrl "
+            f"simulates {want} (`excavrl.envs.config.physics_payload`). Collect into another --data-dir, "
+            f"or remove {dd.root}/staging/{req.terrain}/{req.source} to re-collect them.")
+
+
+def remove_stale(requests: list[CollectionRequest], data_dir=None) -> list[str]:
+    """Remove the staged episodes of each request's (terrain, source) that another
+    demonstrator version or other physics recorded, with the datasets built from them.
+
+    For a pipeline that re-collects what changed: a new simulated operator leaves the
+    scripted demonstrations (hours of simulation at the paper's scale) in place.
+    Returns the 'terrain/source' pairs removed.
+    """
+    dd = as_data_dir(data_dir)
+    removed = []
+    for req in requests:
+        staged = staged_episodes(dd, req.terrain, req.source)
+        try:
+            _check_demonstrator_version(staged, req, dd)
+            _check_physics(staged, req, dd)
+        except ValueError:
+            for ds in affected_dataset_ids(req.terrain, req.source):
+                shutil.rmtree(dd.dataset_path(ds), ignore_errors=True)
+            shutil.rmtree(dd.staging_dir(req.terrain, req.source))
+            removed.append(f"{req.terrain}/{req.source}")
+    return removed
+
+
 def collect(requests: list[CollectionRequest], data_dir=None, workers: int | None = None) -> dict:
     """Collect what is missing for every request, then sync the Minari datasets.
 
@@ -95,6 +133,7 @@ def collect(requests: list[CollectionRequest], data_dir=None, workers: int | Non
     for req in requests:
         staged = staged_episodes(dd, req.terrain, req.source)
         _check_demonstrator_version(staged, req, dd)
+        _check_physics(staged, req, dd)
         have = {ep.seed for ep in staged}
         tasks += [(req.terrain, req.source, s, str(dd.root)) for s in req.seeds() if s not in have]
     # Longest terrains first keeps both workers busy to the end.

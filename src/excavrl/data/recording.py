@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..envs.config import physics_key
 from .episodes import INFO_FIELDS, Episode
 from .extraction import ExtractionConfig, extract_actions, path_deviation
 
@@ -47,6 +48,7 @@ def record_episode(env, policy, seed: int, source: str, reset_options: dict | No
             meta[attr] = float(getattr(policy, attr))
     if hasattr(policy, "version"):
         meta["demonstrator_version"] = int(policy.version)
+    meta["physics_key"] = physics_key(base.config.terrain, base.config)
     done = False
     while not done:
         a = policy.act(obs)

@@ -490,6 +490,7 @@ def dataset_metadata(episodes: Sequence[Episode], dataset_id: str, description: 
         "excavrl_terrains": terrains,
         "excavrl_sources": sources,
         "excavrl_terrain_specs": {t: get_terrain(t).to_dict() for t in terrains},
+        "excavrl_env_configs": _env_configs(terrains),
         "excavrl_seeds": [int(ep.seed) for ep in episodes],
         "excavrl_episode_keys": ["/".join((ep.terrain, ep.source, episode_key(ep))) for ep in episodes],
         "excavrl_versions": ver,
@@ -568,6 +569,7 @@ def _write_appended(build: Path, current: Path, episodes: list[Episode]) -> None
         excavrl_terrains=terrains,
         excavrl_sources=sources,
         excavrl_terrain_specs={t: get_terrain(t).to_dict() for t in terrains},
+        excavrl_env_configs=_env_configs(terrains),
         excavrl_seeds=old["excavrl_seeds"] + fresh["excavrl_seeds"],
         excavrl_episode_keys=old["excavrl_episode_keys"] + fresh["excavrl_episode_keys"],
     )
@@ -575,6 +577,14 @@ def _write_appended(build: Path, current: Path, episodes: list[Episode]) -> None
     steps = int(old["total_steps"]) + sum(ep.length for ep in episodes)
     if MinariStorage.read_raw_metadata(build)["total_steps"] != steps:
         raise DatasetError(f"The appended build {build} does not hold {steps} steps; the old dataset was kept.")
+
+
+def _env_configs(terrains: list[str]) -> dict:
+    """Per terrain, the env config (halt thresholds, reward, controller) its episodes were
+    recorded or rescored with: `collect` refuses episodes of other physics."""
+    from ..envs import PenetrationConfig
+
+    return {t: PenetrationConfig(terrain=t).to_dict() for t in terrains}
 
 
 def _env_spec(terrains: list[str]):

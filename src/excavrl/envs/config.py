@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -97,7 +99,15 @@ class PenetrationConfig:
         return asdict(self)
 
 
-def physics_payload(terrain: str) -> dict:
+def physics_payload(terrain: str, config: PenetrationConfig | None = None) -> dict:
     """What names the physics of an episode on `terrain`: its spec's content hash and the
-    env config. Results of different payloads are never mixed (check-sim, the pipeline)."""
-    return {"spec": get_terrain(terrain).content_hash(), "env": PenetrationConfig(terrain=terrain).to_dict()}
+    env config (default: this excavrl's). Results of different payloads are never mixed
+    (check-sim, collected datasets, the pipeline)."""
+    config = PenetrationConfig(terrain=terrain) if config is None else config
+    return {"spec": get_terrain(terrain).content_hash(), "env": config.to_dict()}
+
+
+def physics_key(terrain: str, config: PenetrationConfig | None = None) -> str:
+    """A short hash of `physics_payload`: recorded with every episode and check-sim row."""
+    payload = json.dumps(physics_payload(terrain, config), sort_keys=True)
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]

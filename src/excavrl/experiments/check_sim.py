@@ -8,7 +8,6 @@ fixed action sequence gives different outcomes on different beds.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from functools import cache
 from pathlib import Path
@@ -16,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..envs import PenetrationConfig
-from ..envs.config import physics_payload
+from ..envs.config import physics_key
 from ..policies.baselines import make_policy
 from ..policies.rollout import run_episode
 from ..runtime.parallel import env_for, run_tasks
@@ -49,7 +48,7 @@ def _episode(task) -> dict:
 def sim_key(terrain: str) -> str:
     """Names the physics an episode ran with (terrain spec and env config): a resumed
     log reuses only the episodes of the physics it runs now."""
-    return hashlib.sha256(json.dumps(physics_payload(terrain), sort_keys=True).encode()).hexdigest()[:16]
+    return physics_key(terrain)
 
 
 def _bed(task) -> int:

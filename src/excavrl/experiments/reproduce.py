@@ -167,7 +167,7 @@ class Pipeline:
 
     # --------------------------------------------------------------- stages
     def data(self) -> dict:
-        from ..data.collect import CollectionRequest, collect
+        from ..data.collect import CollectionRequest, collect, remove_stale
 
         c = self.cfg
         reqs = [CollectionRequest(t, "scripted", c.scripted_episodes, c.data_seed) for t in c.training_terrains]
@@ -178,10 +178,15 @@ class Pipeline:
                "demonstrators": _demonstrator_versions()}
         self._seeds = {(r.terrain, r.source): set(r.seeds()) for r in reqs}
         # More or fewer episodes keep the ones collected (episodes are selected by seed);
-        # other physics or seeds clear the folder.
-        return self._stage("data", key, lambda folder: {"collect": _jsonable(collect(reqs, folder, self.workers))},
-                           folder_key={"sim": key["sim"], "data_seed": c.data_seed,
-                                       "demonstrators": key["demonstrators"]})
+        # another demonstrator version or other physics re-collects only the (terrain,
+        # source) pairs it concerns; other seeds clear the folder.
+        def run(folder: Path) -> dict:
+            removed = remove_stale(reqs, folder)
+            if removed:
+                self.log(f"stage data: re-collecting {', '.join(removed)} (other demonstrator or physics)")
+            return {"collect": _jsonable(collect(reqs, folder, self.workers)), "re_collected": removed}
+
+        return self._stage("data", key, run, folder_key={"data_seed": c.data_seed})
 
     def episodes(self, terrain: str, source: str | None = None) -> list:
         """This config's episodes of `terrain` (its seeds only), scripted and teleop unless `source`."""
