@@ -61,6 +61,10 @@ def test_tiny_pipeline_end_to_end_resumes_after_an_interruption(tmp_path):
     results = json.loads((tmp_path / "results.json").read_text())
     assert set(results["cells"]) == {"sand", "wood_blocks"}
     assert results["cells"]["sand"]["iql"]["n"] == 1 and "general_finetuned" in results["cells"]["wood_blocks"]
+    # Every method of a terrain, the demonstrators included, runs on the same evaluation seeds (paired).
+    seeds = {m: [t["seed"] for t in cell["trials"]] for m, cell in results["cells"]["sand"].items()}
+    assert {"vertical_downward", "demos_scripted", "demos_teleop", "bc", "iql"} <= set(seeds)
+    assert len({tuple(v) for v in seeds.values()}) == 1, seeds
     for name in ("table2.csv", "table3.csv"):
         rows = list(csv.DictReader(open(tmp_path / name)))
         assert rows and "return_mean" in rows[0]

@@ -2,6 +2,7 @@
 
 A *policy spec* names what to run, so worker processes can build it themselves:
     {"kind": "baseline", "name": "vertical_downward" | "scripted"}
+    {"kind": "demonstrator", "name": "scripted" | "teleop"}  (the datasets' demonstrators)
     {"kind": "checkpoint", "path": <checkpoint dir>, "z_demo": [floats] | None}
 Trial i of a terrain always uses seed EVAL_SEED_OFFSET + i (the same bed and first
 contact point for every method): comparisons between methods are paired.
@@ -32,13 +33,18 @@ def build_policy(spec: dict):
             from ..policies.baselines import make_policy
 
             _POLICIES[key] = make_policy(spec["name"])
+        elif spec["kind"] == "demonstrator":
+            from ..data.collect import make_source_policy
+
+            _POLICIES[key] = make_source_policy(spec["name"])
         elif spec["kind"] == "checkpoint":
             from ..learning import load_policy
 
             z = None if spec.get("z_demo") is None else np.asarray(spec["z_demo"], np.float32)
             _POLICIES[key] = load_policy(spec["path"], z_demo=z)
         else:
-            raise ValueError(f"Unknown policy spec kind {spec['kind']!r}: expected baseline or checkpoint.")
+            raise ValueError(f"Unknown policy spec kind {spec['kind']!r}: expected baseline, demonstrator "
+                             "or checkpoint.")
     return _POLICIES[key]
 
 
@@ -79,17 +85,4 @@ def evaluate_cells(cells: dict, seeds: list[int], workers: int, description: str
     for name, (_, _, train_seed) in cells.items():
         out[name] = [{**t, "train_seed": train_seed} for t in trials[i:i + len(seeds)]]
         i += len(seeds)
-    return out
-
-
-def episode_trials(episodes, agent_dt_s: float = 0.1) -> list[dict]:
-    """Dataset episodes (demonstrations) as trials, so demos fill table cells like policies."""
-    out = []
-    for ep in episodes:
-        w = ep.infos["wrench"][1:]
-        out.append({"seed": ep.seed, "train_seed": None, "return": ep.episode_return, "success": ep.success,
-                    "jammed": ep.jammed,
-                    "steps": ep.length, "duration_s": ep.length * agent_dt_s,
-                    "mean_contact_force_N": float(np.mean(np.hypot(w[:, 0], w[:, 1]))),
-                    "max_contact_force_N": float(ep.infos["max_contact_force_N"][-1]), "unstable": False})
     return out

@@ -283,7 +283,7 @@ class Pipeline:
         return np.asarray(z1).tolist(), [str(t) for t in t1], probe
 
     def evaluate(self) -> dict:
-        from .evaluate import episode_trials, eval_seeds, evaluate_cells
+        from .evaluate import eval_seeds, evaluate_cells
 
         c = self.cfg
         key = {"finetune": self.hashes["finetune"], "trials": c.eval_trials}
@@ -294,6 +294,13 @@ class Pipeline:
                 z = self._z_demo(terrain)
                 runs[(terrain, "vertical_downward", None)] = (terrain, {"kind": "baseline",
                                                                         "name": "vertical_downward"}, None)
+                # The demonstrators run on the evaluation seeds too, so every comparison with
+                # them is paired: on a particle terrain the bed and contact point move a
+                # demonstrator's mean return by more than the methods differ (docs/data.md).
+                if terrain in c.training_terrains:
+                    for source in ("scripted", "teleop") if c.teleop_episodes else ("scripted",):
+                        runs[(terrain, f"demos_{source}", None)] = (terrain, {"kind": "demonstrator",
+                                                                              "name": source}, None)
                 methods = [("general", None), ("general_finetuned", terrain)]
                 if terrain in c.training_terrains:
                     methods = [("bc", terrain), ("iql", terrain), ("iql_finetuned", terrain)] + methods
@@ -302,13 +309,7 @@ class Pipeline:
                         path = str(self._policy_dir(method, dir_terrain, s))
                         runs[(terrain, method, s)] = (terrain, {"kind": "checkpoint", "path": path, "z_demo": z}, s)
             trials = evaluate_cells(runs, eval_seeds(c.eval_trials), self.workers, "evaluate (every cell)")
-            cells: dict = {}
-            for terrain in c.training_terrains + c.held_out_terrains:
-                row = cells.setdefault(terrain, {})
-                if terrain in c.training_terrains:
-                    row["demos_scripted"] = episode_trials(self.episodes(terrain, "scripted"))
-                    if c.teleop_episodes:
-                        row["demos_teleop"] = episode_trials(self.episodes(terrain, "teleop"))
+            cells: dict = {terrain: {} for terrain in c.training_terrains + c.held_out_terrains}
             for (terrain, method, _), tr in trials.items():  # seeds of one method in order: seed 0's trials first
                 cells[terrain].setdefault(method, []).extend(tr)
             cells = {t: dict(sorted(row.items(), key=lambda kv: METHODS.index(kv[0]))) for t, row in cells.items()}

@@ -178,6 +178,8 @@ def build_table(name: str, title: str, methods: Sequence[str], terrains: Sequenc
                     if m in stats.get(terrain, {}) and stats[terrain][m]["n"] > 0]
     all_notes = ["mean ± std over trials; duration over non-jammed trials; contact force: mean over all trials "
                  "of each trial's mean contact force.",
+                 "Every column ran on the same evaluation seeds (paired), the demos too: the scripted demonstrator "
+                 "and the simulated operator, run there (not the datasets' episodes).",
                  f"† at least {MOSTLY_JAMMED:.0%} of the trials jammed (the paper writes 'Jamming').",
                  "¹ one training seed: the interval resamples trials only (seed-to-seed variation not captured).",
                  PAPER_NOTE, *notes]
