@@ -89,9 +89,10 @@ def test_replaying_extracted_actions_follows_the_recorded_path_on_sand():
         ep = record_episode(env, SimulatedOperator(), seed=seed, source="teleop")
         assert ep.meta["actions"].startswith("extracted")
         errors.append(replay_error(env, ep))
-    # Measured (excavrl data check-extraction, 30 sand episodes): per-episode maximum
-    # median 8.6 mm, 95th percentile 22 mm; these three reach 11.4 mm.
-    assert max(e["max_position_m"] for e in errors) < 0.015
+    # Measured (excavrl data check-extraction, 30 sand episodes, docs/data.md): these three
+    # reach 15.0 mm with operator v3 (11.4 with v2). A replay that lags at every sweep turn
+    # (the bug before the turning-point overshoot) was 13-45 mm off in every episode.
+    assert max(e["max_position_m"] for e in errors) < 0.020
     # The comparison covers most of each episode (a replay that creeps deeper near a
     # stall may reach the target sooner: seed 102 after 47 of 69 recorded steps).
     assert all(e["common_steps"] >= min(e["recorded_steps"] + 1, 40) for e in errors)

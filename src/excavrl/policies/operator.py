@@ -39,8 +39,10 @@ from ..primitives import PARAMETER_HIGH, VELOCITY_LIMITS
 
 # Bump when the operator's behaviour changes: its episodes record it, and a collection
 # never mixes episodes of two versions (excavrl.data.collect). 2: bold after a stall,
-# easing off near the comfort force, wiggle turning when blocked sideways.
-OPERATOR_VERSION = 2
+# easing off near the comfort force, wiggle turning when blocked sideways. 3: gentler
+# (comfort 25-45 N, at most 50 N, easing off from 35% of it): v2 pushed harder than the
+# scripted demonstrator and lost to it on wood blocks and red mulch (docs/data.md).
+OPERATOR_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -49,10 +51,10 @@ class OperatorModel:
 
     skill_range: tuple[float, float] = (0.2, 1.0)  # 0 = novice, 1 = expert
     push_speed_m_s: tuple[float, float] = (0.008, 0.026)  # descent speed, novice -> expert
-    comfort_force_N: tuple[float, float] = (30.0, 55.0)  # back off above this perceived |F|
+    comfort_force_N: tuple[float, float] = (25.0, 45.0)  # back off above this perceived |F|
     back_off_steps: tuple[int, int] = (2, 5)  # how long one back-off lasts (agent steps)
     back_off_speed_m_s: float = 0.015  # lift speed while backing off
-    ease_from_fraction: float = 0.5  # the push slows above this share of the comfort force
+    ease_from_fraction: float = 0.35  # the push slows above this share of the comfort force
     wiggle_amplitude_m: tuple[float, float] = (0.008, 0.024)  # x excursion around entry
     wiggle_speed_m_s: tuple[float, float] = (0.02, 0.05)  # sweep speed while wiggling
     sideways_comfort_fraction: float = 0.35  # the wiggle turns at this share of the comfort force
@@ -65,7 +67,7 @@ class OperatorModel:
     min_push_fraction: float = 0.5  # caution never slows the push below this share of the first
     stall_progress_m: float = 0.003  # a push that got less deeper than this stalled
     boldness_N: float = 6.0  # comfort raised per stalled push ...
-    comfort_max_N: float = 55.0  # ... up to this (Table 1's F_lim_z range tops out at 70 N)
+    comfort_max_N: float = 50.0  # ... up to this (Table 1's F_lim_z range tops out at 70 N)
     wiggle_growth: float = 1.25  # wiggle amplitude factor per stalled push ...
     wiggle_max_m: float = 0.026  # ... up to this (Table 1's largest d_lim_x is 0.03 m)
 
