@@ -5,4 +5,6 @@ cd "$(dirname "$0")/.."
 ./scripts/setup.sh
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 .venv/bin/ruff check src tests
-.venv/bin/python -m pytest tests
+# One test process per core (EXCAVRL_TEST_WORKERS=0 runs them in this process);
+# the slowest tests are listed so a creeping suite shows.
+.venv/bin/python -m pytest tests -n "${EXCAVRL_TEST_WORKERS:-auto}" --durations=15

@@ -13,6 +13,13 @@ if "EXCAVRL_CACHE_DIR" not in os.environ:
     atexit.register(shutil.rmtree, _session_beds, ignore_errors=True)
     os.environ["EXCAVRL_CACHE_DIR"] = _session_beds
 os.environ.setdefault("MUJOCO_GL", "egl")
+# Under pytest-xdist one test process runs per core: each keeps torch to one thread so
+# the processes do not oversubscribe the cores.
+if "PYTEST_XDIST_WORKER" in os.environ:
+    os.environ.setdefault("EXCAVRL_TORCH_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
 
 
 @pytest.fixture
