@@ -36,6 +36,7 @@ def test_check_sim_writes_the_json_report(tmp_path):
                 "scripted_mean_steps", "scripted_return_mean", "scripted_return_std",
                 "mean_max_contact_force_N", "realtime_factor", "unstable_episodes"):
         assert key in row
+    assert row["scripted_mean_steps_ci95"] is None  # one episode: no interval
     targets = json.loads(out.read_text())["targets"]
     assert [t["met"] for t in targets][-1] is None  # 1 random episode: stability not judged
     assert "acceptance targets" in result.output
@@ -45,7 +46,8 @@ def _terrain_row(**over):
     row = {"vertical_downward_jam_rate": 0.9, "scripted_success_rate": 0.7, "scripted_jam_rate": 0.0,
            "scripted_mean_steps": 80.0, "scripted_return_std_over_abs_mean": 0.3,
            "mean_max_contact_force_N": 60.0, "fixed_sequence_final_depth_std_m": 0.002,
-           "random_episodes": 40, "unstable_episodes": 0, "mujoco_warnings": 0}
+           "random_episodes": 40, "unstable_episodes": 0, "mujoco_warnings": 0,
+           "scripted_mean_steps_ci95": [70.0, 90.0], "mean_max_contact_force_N_ci95": [55.0, 65.0]}
     return {**row, **over}
 
 
@@ -59,12 +61,13 @@ def test_check_sim_targets_name_what_is_missed():
     rows["marble_chips"]["vertical_downward_jam_rate"] = 0.2
     rows["wood_blocks"]["vertical_downward_jam_rate"] = 0.4
     rows["red_mulch"]["scripted_mean_steps"] = 130.0
+    rows["red_mulch"]["scripted_mean_steps_ci95"] = [118.0, 142.0]
     rows["sand"]["mean_max_contact_force_N"] = 95.0
     rows["pea_pebbles"]["unstable_episodes"] = 1
     got = {t["target"].split(":")[0]: t for t in targets({"terrains": rows})}
     plunge = next(t for name, t in got.items() if name.startswith("vertical plunge"))
     assert plunge["met"] is False and plunge["measured"].startswith("3 of 5")
-    assert got["red_mulch"]["met"] is False and "mean steps 130" in got["red_mulch"]["measured"]
+    assert got["red_mulch"]["met"] is False and "mean steps 130, 95% CI [118, 142]" in got["red_mulch"]["measured"]
     assert got["wood_blocks"]["met"] is True  # the plunge is not the scripted target
     assert "fragmented_rocks" not in got  # held out: no scripted target
     assert got["fragmented rocks have the highest mean max contact force"]["met"] is False
@@ -125,3 +128,23 @@ def test_random_episodes_leave_the_terrains_force_statistics_alone():
     assert row["mean_max_contact_force_N"] == with_random["mean_max_contact_force_N"] == 75.0
     assert (with_random["random_episodes"], with_random["random_unstable_episodes"]) == (2, 1)
     assert with_random["unstable_episodes"] == 1
+
+
+def test_check_sim_intervals_bracket_their_means():
+    from excavrl.experiments.check_sim import terrain_row
+
+    def ep(policy, steps, jammed, force):
+        return {"policy": policy, "steps": steps, "jammed": jammed, "success": not jammed, "episode_return": -steps,
+                "max_contact_force_N": force, "fixed": False, "final_depth_m": 0.05, "sim_time_s": 1.0,
+                "wall_time_s": 1.0, "unstable": False, "mujoco_warnings": 0, "n_dynamic_particles": 10, "bed": 0}
+
+    rows = [ep("scripted", s, False, 50.0 + s / 10) for s in (60, 80, 100, 150, 150)]
+    rows += [ep("vertical_downward", 35, j, 76.0) for j in (True, True, False)]
+    rows += [{**ep("actions", 60, False, 50.0), "fixed": True, "final_depth_m": d} for d in (0.03, 0.04)]
+    row = terrain_row(rows)
+    low, high = row["scripted_mean_steps_ci95"]
+    assert low < row["scripted_mean_steps"] == 108.0 < high <= 150.0
+    low, high = row["vertical_downward_jam_rate_ci95"]
+    assert 0.0 <= low < 2 / 3 < high <= 1.0
+    low, high = row["mean_max_contact_force_N_ci95"]
+    assert low < row["mean_max_contact_force_N"] < high

@@ -22,6 +22,7 @@ from ..runtime.parallel import env_for, run_tasks
 from ..runtime.provenance import versions, write_json_atomic
 from ..scene.beds import get_bed
 from ..terrains import get_terrain
+from .stats import bootstrap_ci
 
 FIXED_SEQUENCE_SEED = 12345  # the fixed action sequence of the distribution check
 
@@ -118,31 +119,49 @@ def _stats(rows: list[dict]) -> dict:
     }
 
 
+def _ci95(values) -> list[float] | None:
+    """95% percentile-bootstrap interval of the mean over episodes (is a near miss noise?);
+    None below two episodes."""
+    if len(values) < 2:
+        return None
+    low, high, _ = bootstrap_ci(values)
+    return [low, high]
+
+
+def _ci_text(ci: list[float] | None, digits: int) -> str:
+    return "" if ci is None else f", 95% CI [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
+
+
 def terrain_row(mine: list[dict]) -> dict:
     """One terrain's row of the report from its logged episodes.
 
     The mean max contact force is over the plunges and scripted episodes, the two
     policies that penetrate: random-action episodes (the stability test) wander at a few
     newtons and would make the hardest-terrain target depend on how many were run.
+    The `*_ci95` entries bootstrap the episodes of the statistic beside them.
     """
-    vd = _stats([r for r in mine if r["policy"] == "vertical_downward"])
-    sc = _stats([r for r in mine if r["policy"] == "scripted"])
+    vd_rows = [r for r in mine if r["policy"] == "vertical_downward"]
+    sc_rows = [r for r in mine if r["policy"] == "scripted"]
+    vd, sc = _stats(vd_rows), _stats(sc_rows)
+    penetrating = [r["max_contact_force_N"] for r in vd_rows + sc_rows]
     fixed = [r for r in mine if r["fixed"]]
     rnd = [r for r in mine if r["policy"] == "random"]
     sim = sum(r["sim_time_s"] for r in mine)
     wall = sum(r["wall_time_s"] for r in mine)
     return {
         "vertical_downward_jam_rate": vd["jam_rate"],
+        "vertical_downward_jam_rate_ci95": _ci95([r["jammed"] for r in vd_rows]),
         "vertical_downward_success_rate": vd["success_rate"],
         "vertical_downward_mean_max_contact_force_N": vd["mean_max_contact_force_N"],
         "scripted_success_rate": sc["success_rate"],
         "scripted_jam_rate": sc["jam_rate"],
         "scripted_mean_steps": sc["mean_steps"],
+        "scripted_mean_steps_ci95": _ci95([r["steps"] for r in sc_rows]),
         "scripted_return_mean": sc["return_mean"],
         "scripted_return_std": sc["return_std"],
         "scripted_return_std_over_abs_mean": sc["return_std"] / max(abs(sc["return_mean"]), 1e-9),
-        "mean_max_contact_force_N": float(np.mean([r["max_contact_force_N"] for r in mine
-                                                   if r["policy"] in ("vertical_downward", "scripted")])),
+        "mean_max_contact_force_N": float(np.mean(penetrating)),
+        "mean_max_contact_force_N_ci95": _ci95(penetrating),
         "fixed_sequence_final_depth_std_m": float(np.std([r["final_depth_m"] for r in fixed])),
         "fixed_sequence_return_std": float(np.std([r["episode_return"] for r in fixed])),
         "fixed_sequence_beds": sorted({r["bed"] for r in fixed}),
@@ -216,7 +235,7 @@ def targets(report: dict) -> list[dict]:
         if r["scripted_success_rate"] < SCRIPTED_MIN_SUCCESS_RATE:
             fails.append(f"success {r['scripted_success_rate']:.2f}")
         if not SCRIPTED_STEPS[0] <= r["scripted_mean_steps"] <= SCRIPTED_STEPS[1]:
-            fails.append(f"mean steps {r['scripted_mean_steps']:.0f}")
+            fails.append(f"mean steps {r['scripted_mean_steps']:.0f}{_ci_text(r.get('scripted_mean_steps_ci95'), 0)}")
         if r["scripted_return_std_over_abs_mean"] < SCRIPTED_MIN_RELATIVE_SPREAD:
             fails.append(f"return spread {r['scripted_return_std_over_abs_mean']:.2f}")
         measured = (f"jam {r['scripted_jam_rate']:.2f}, success {r['scripted_success_rate']:.2f}, "
@@ -228,9 +247,10 @@ def targets(report: dict) -> list[dict]:
     if "fragmented_rocks" in rows and len(rows) > 1:
         force = {t: r["mean_max_contact_force_N"] for t, r in rows.items()}
         top = max(force, key=force.get)
+        ci = {t: _ci_text(r.get("mean_max_contact_force_N_ci95"), 1) for t, r in rows.items()}
         add("fragmented rocks have the highest mean max contact force",
-            f"highest: {top} {force[top]:.1f} N (fragmented_rocks {force['fragmented_rocks']:.1f} N)",
-            top == "fragmented_rocks")
+            f"highest: {top} {force[top]:.1f} N{ci[top]} (fragmented_rocks {force['fragmented_rocks']:.1f} N"
+            f"{ci['fragmented_rocks']})", top == "fragmented_rocks")
     spread = {t: r["fixed_sequence_final_depth_std_m"] for t, r in rows.items()}
     add("one fixed action sequence gives different outcomes on different beds",
         ", ".join(f"{t} depth std {v * 1000:.2f} mm" for t, v in spread.items()),
