@@ -146,5 +146,8 @@ def test_check_sim_intervals_bracket_their_means():
     assert low < row["scripted_mean_steps"] == 108.0 < high <= 150.0
     low, high = row["vertical_downward_jam_rate_ci95"]
     assert 0.0 <= low < 2 / 3 < high <= 1.0
+    every = terrain_row(rows[:5] + [ep("vertical_downward", 35, True, 76.0)] * 20 + rows[-2:])
+    assert every["vertical_downward_jam_rate"] == 1.0
+    assert 0.8 < every["vertical_downward_jam_rate_ci95"][0] < 0.85  # Wilson: 20 of 20 is not certainty
     low, high = row["mean_max_contact_force_N_ci95"]
     assert low < row["mean_max_contact_force_N"] < high

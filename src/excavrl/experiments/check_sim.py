@@ -128,6 +128,17 @@ def _ci95(values) -> list[float] | None:
     return [low, high]
 
 
+def _wilson95(flags) -> list[float] | None:
+    """95% Wilson score interval of a rate: unlike a bootstrap it stays open at 0 or n of n."""
+    n = len(flags)
+    if n == 0:
+        return None
+    p, z = float(np.mean(flags)), 1.959963984540054
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return [max(0.0, centre - half), min(1.0, centre + half)]
+
+
 def _ci_text(ci: list[float] | None, digits: int) -> str:
     return "" if ci is None else f", 95% CI [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
 
@@ -138,7 +149,8 @@ def terrain_row(mine: list[dict]) -> dict:
     The mean max contact force is over the plunges and scripted episodes, the two
     policies that penetrate: random-action episodes (the stability test) wander at a few
     newtons and would make the hardest-terrain target depend on how many were run.
-    The `*_ci95` entries bootstrap the episodes of the statistic beside them.
+    The `*_ci95` entries are 95% intervals: Wilson's for the jam rate, a bootstrap over
+    episodes for the means.
     """
     vd_rows = [r for r in mine if r["policy"] == "vertical_downward"]
     sc_rows = [r for r in mine if r["policy"] == "scripted"]
@@ -150,7 +162,7 @@ def terrain_row(mine: list[dict]) -> dict:
     wall = sum(r["wall_time_s"] for r in mine)
     return {
         "vertical_downward_jam_rate": vd["jam_rate"],
-        "vertical_downward_jam_rate_ci95": _ci95([r["jammed"] for r in vd_rows]),
+        "vertical_downward_jam_rate_ci95": _wilson95([r["jammed"] for r in vd_rows]),
         "vertical_downward_success_rate": vd["success_rate"],
         "vertical_downward_mean_max_contact_force_N": vd["mean_max_contact_force_N"],
         "scripted_success_rate": sc["success_rate"],
