@@ -91,12 +91,12 @@ PRESETS = {
                             eval_trials=1, filmstrips=True),
     # The README's main job: every table and figure, on the two terrains fast enough for
     # minutes (sand ~3x, wood blocks ~1x real time). No held-out terrain: fragmented rocks
-    # run at ~0.04x real time (check-sim), minutes per episode; see "standard".
+    # run at ~0.05-0.1x real time (check-sim), minutes per episode; see "standard".
     "quick": ReproduceConfig("quick", ("sand", "wood_blocks"), (), scripted_episodes=10,
                              teleop_episodes=3, demo_k=3, train_seeds=(0,), encoder_steps=200, iql_steps=3000,
                              bc_steps=3000, finetune_rounds=2, eval_trials=3),
     # Enough data and training for the learning claims on the two fast training terrains,
-    # with red mulch as the unseen terrain: fragmented rocks (~0.04x real time, ~3 min per
+    # with red mulch as the unseen terrain: fragmented rocks (~0.05-0.1x real time, 1-3 min per
     # episode here) would make its 5 demos, fine-tuning and evaluation an hour on their
     # own; mulch (~0.3x) keeps the held-out claim measurable in a sitting. Rocks: "paper".
     "standard": ReproduceConfig("standard", ("sand", "wood_blocks"), ("red_mulch",), scripted_episodes=30,

@@ -131,15 +131,21 @@ register(TerrainSpec(
     description="Large sharp irregular rock fragments (random convex hulls), wide size spread",
     model="particles",
     shape="hull",
-    size_range_m=(0.035, 0.065),  # coarse-grained x ~1.2 from 20-60 mm: the largest
+    # Coarse-grained x 1.3-2.2 from 20-60 mm, clearly the largest (marble chips 38-48 mm) as
+    # the real materials are; 35-65 mm flat shards packed twice the hulls (docs/physics.md).
+    size_range_m=(0.045, 0.08),
     aspect_range=(0.45, 0.9),
     flatness_range=(0.3, 0.65),
     irregularity=0.7,
     hull_points=9,  # few facets: sharp edges and corners
     density_kg_m3=2700.0,  # granite/limestone
     friction=0.75,
-    solref_timeconst_s=0.008,  # hull piles: 4 ms blew up a still bed at 1 ms steps
+    # Rock is the stiffest material here: as stiff as wood blocks' contacts at least. At 8 ms
+    # (v1) the scripted demonstrator found the rocks the easiest terrain; 4 ms blew up
+    # still hull piles at 1 ms steps.
+    solref_timeconst_s=0.006,
     held_out=True,
     physical_size_range_m=(0.020, 0.060),
     sources="Density: granite 2650-2750 kg/m^3; friction: fractured rock 0.6-0.8.",
+    spec_version=2,  # v2: 45-80 mm, 6 ms contacts (was 35-65 mm, 8 ms)
 ))
