@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 from functools import cache
 from pathlib import Path
+from statistics import NormalDist
 
 import numpy as np
 
@@ -22,7 +23,7 @@ from ..runtime.parallel import env_for, run_tasks
 from ..runtime.provenance import versions, write_json_atomic
 from ..scene.beds import get_bed
 from ..terrains import get_terrain
-from .stats import bootstrap_ci
+from .stats import CONFIDENCE, bootstrap_ci
 
 FIXED_SEQUENCE_SEED = 12345  # the fixed action sequence of the distribution check
 
@@ -129,11 +130,12 @@ def _ci95(values) -> list[float] | None:
 
 
 def _wilson95(flags) -> list[float] | None:
-    """95% Wilson score interval of a rate: unlike a bootstrap it stays open at 0 or n of n."""
+    """Wilson score interval of a rate at the project's CONFIDENCE: unlike a bootstrap it
+    stays open at 0 or n of n."""
     n = len(flags)
     if n == 0:
         return None
-    p, z = float(np.mean(flags)), 1.959963984540054
+    p, z = float(np.mean(flags)), NormalDist().inv_cdf(0.5 + CONFIDENCE / 2)
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
     return [max(0.0, centre - half), min(1.0, centre + half)]
