@@ -197,7 +197,8 @@ def check_sim(terrains: list[str], episodes: int, random_episodes: int, workers:
         tasks += [(t, "scripted", 2000 + s, False) for s in range(episodes)]
         tasks += [(t, "actions", 3000 + s, True) for s in range(min(episodes, 5))]
     per = int(np.ceil(random_episodes / len(terrains)))
-    tasks += [(t, "random", 4000 + s, False) for t in terrains for s in range(per)]
+    # Seed-major, so a run stopped part-way has tested every terrain about equally.
+    tasks += [(t, "random", 4000 + s, False) for s in range(per) for t in terrains]
     rows = _run_resumable(tasks, workers, json_path)
     report: dict = {"terrains": {}, "versions": versions(),
                     "config": {"episodes": episodes, "random_episodes": per * len(terrains),
