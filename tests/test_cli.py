@@ -100,6 +100,17 @@ def test_check_sim_resumes_from_its_episode_log(tmp_path):
     assert second == first  # the re-run episodes reproduce the lost ones exactly
 
 
+def test_check_sim_rebuilt_from_a_complete_log_settles_no_beds(tmp_path, monkeypatch):
+    from excavrl.experiments import check_sim
+
+    asked = []
+    monkeypatch.setattr(check_sim, "prepare_beds", lambda terrains, workers: asked.append(list(terrains)))
+    out = str(tmp_path / "check.json")
+    check_sim.check_sim(["sand"], episodes=1, random_episodes=0, workers=1, json_path=out)
+    check_sim.check_sim(["sand"], episodes=1, random_episodes=0, workers=1, json_path=out)
+    assert asked == [["sand"], []]
+
+
 def test_check_sim_reruns_episodes_logged_with_other_physics(tmp_path):
     out = tmp_path / "check.json"
     args = _check_sim_on_sand(out, episodes=1)

@@ -81,6 +81,7 @@ def _run_resumable(tasks: list, workers: int, json_path: str | None) -> list[dic
     is an episode of other physics: see `sim_key`).
     """
     if not json_path:
+        prepare_beds(sorted({t[0] for t in tasks}), workers)
         return run_tasks(_episode, tasks, workers, "check-sim episodes")
     log = Path(str(json_path) + ".episodes.jsonl")
     done: dict[str, dict] = {}
@@ -93,6 +94,7 @@ def _run_resumable(tasks: list, workers: int, json_path: str | None) -> list[dic
             if row.get("sim_key") == sim_key(row["terrain"]):
                 done[row["task_key"]] = row
     todo = [t for t in tasks if _task_key(t) not in done]
+    prepare_beds(sorted({t[0] for t in todo}), workers)  # a report rebuilt from the log settles nothing
     log.parent.mkdir(parents=True, exist_ok=True)
     torn = log.exists() and log.stat().st_size > 0 and not log.read_bytes().endswith(b"\n")
     with log.open("a") as f:
@@ -190,7 +192,6 @@ def terrain_row(mine: list[dict]) -> dict:
 
 def check_sim(terrains: list[str], episodes: int, random_episodes: int, workers: int,
               json_path: str | None) -> dict:
-    prepare_beds(terrains, workers)
     tasks = []
     for t in terrains:
         tasks += [(t, "vertical_downward", 1000 + s, False) for s in range(episodes)]
