@@ -70,7 +70,10 @@ def test_check_sim_targets_name_what_is_missed():
     assert got["red_mulch"]["met"] is False and "mean steps 130, 95% CI [118, 142]" in got["red_mulch"]["measured"]
     assert got["wood_blocks"]["met"] is True  # the plunge is not the scripted target
     assert "fragmented_rocks" not in got  # held out: no scripted target
-    assert got["fragmented rocks have the highest mean max contact force"]["met"] is False
+    hardest = got["fragmented rocks have the highest mean max contact force"]
+    assert hardest["met"] is False
+    assert hardest["measured"].startswith("highest sand 95.0 N, 95% CI [55.0, 65.0], next fragmented_rocks 90.0 N")
+    assert hardest["measured"].endswith("the intervals overlap")
     assert got["0 unstable episodes over >= 200 random-action episodes"]["met"] is False
 
 

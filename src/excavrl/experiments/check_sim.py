@@ -262,11 +262,15 @@ def targets(report: dict) -> list[dict]:
             measured + ("" if not fails else " (misses: " + "; ".join(fails) + ")"), not fails)
     if "fragmented_rocks" in rows and len(rows) > 1:
         force = {t: r["mean_max_contact_force_N"] for t, r in rows.items()}
-        top = max(force, key=force.get)
-        ci = {t: _ci_text(r.get("mean_max_contact_force_N_ci95"), 1) for t, r in rows.items()}
+        first, second = sorted(force, key=force.get, reverse=True)[:2]
+        ci = {t: rows[t].get("mean_max_contact_force_N_ci95") for t in (first, second)}
+        # Met is the criterion (the highest mean); the text says whether the
+        # intervals separate the first two, i.e. whether the ranking is more than noise.
+        separated = None not in ci.values() and ci[first][0] > ci[second][1]
         add("fragmented rocks have the highest mean max contact force",
-            f"highest: {top} {force[top]:.1f} N{ci[top]} (fragmented_rocks {force['fragmented_rocks']:.1f} N"
-            f"{ci['fragmented_rocks']})", top == "fragmented_rocks")
+            f"highest {first} {force[first]:.1f} N{_ci_text(ci[first], 1)}, next {second} "
+            f"{force[second]:.1f} N{_ci_text(ci[second], 1)}; the intervals "
+            f"{'separate them' if separated else 'overlap'}", first == "fragmented_rocks")
     spread = {t: r["fixed_sequence_final_depth_std_m"] for t, r in rows.items()}
     add("one fixed action sequence gives different outcomes on different beds",
         ", ".join(f"{t} depth std {v * 1000:.2f} mm" for t, v in spread.items()),
