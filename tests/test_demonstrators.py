@@ -49,3 +49,29 @@ def test_compare_sources_refuses_a_single_seed_and_an_unknown_terrain(tmp_path):
     bad = runner.invoke(app, ["data", "compare-sources", "--terrain", "gravel", "--episodes", "2"])
     assert bad.exit_code != 0 and "gravel" in bad.output
 
+
+
+def test_compare_sources_resumes_from_its_episode_log_and_extends_it(tmp_path):
+    out = tmp_path / "cmp.json"
+    log = tmp_path / "cmp.json.episodes.jsonl"
+
+    def run(episodes: int) -> dict:
+        result = CliRunner().invoke(app, ["data", "compare-sources", "--terrain", "sand", "--episodes",
+                                          str(episodes), "--workers", "1", "--json", str(out)])
+        assert result.exit_code == 0, result.output
+        return json.loads(out.read_text())["terrains"]["sand"]
+
+    first = run(2)
+    lines = log.read_text().splitlines()
+    assert len(lines) == 4
+    log.write_text("\n".join(lines[:2]) + "\n" + lines[2][:15])  # killed: one lost, one torn
+    assert run(2) == first  # the lost episodes run again and reproduce the report
+    row = json.loads(lines[0])
+    stale = dict(row, task_key=row["task_key"].replace("1000000", "1000002"), seed=row["seed"] + 2,
+                 sim_key="another-operator", **{"return": 99.0})
+    log.write_text(log.read_text() + json.dumps(stale) + "\n")
+    third = run(3)  # a third seed: its stale scripted row (another operator's) is run again, not read
+    keys = [json.loads(line)["task_key"] for line in log.read_text().splitlines() if line.endswith("}")]
+    assert len(set(keys)) == 6 and len(keys) == 4 + 1 + 2
+    assert third["episodes"][:4] == first["episodes"]
+    assert all(e["return"] != 99.0 for e in third["episodes"])

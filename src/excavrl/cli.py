@@ -349,7 +349,8 @@ def data_compare_sources(
 
     try:
         names = _terrain_list(terrain)
-        report = compare_sources(names, episodes, workers or default_workers())
+        log = None if json_path is None else json_path + ".episodes.jsonl"  # resumes a killed run
+        report = compare_sources(names, episodes, workers or default_workers(), log_path=log)
     except ValueError as exc:
         _fail(exc)
     table = Table(title=f"demonstrators on {episodes} shared seeds (return: mean +- std)")

@@ -8,7 +8,6 @@ fixed action sequence gives different outcomes on different beds.
 
 from __future__ import annotations
 
-import json
 from functools import cache
 from pathlib import Path
 from statistics import NormalDist
@@ -19,6 +18,7 @@ from ..envs import PenetrationConfig
 from ..envs.config import physics_key
 from ..policies.baselines import make_policy
 from ..policies.rollout import run_episode
+from ..runtime.episode_log import read_log, run_appending
 from ..runtime.parallel import env_for, run_tasks
 from ..runtime.provenance import versions, write_json_atomic
 from ..scene.beds import get_bed
@@ -74,38 +74,17 @@ def _task_key(task) -> str:
 
 
 def _run_resumable(tasks: list, workers: int, json_path: str | None) -> list[dict]:
-    """Run the episodes, appending each finished one to `<json>.episodes.jsonl`.
-
-    A killed run loses only the episodes in flight: running the same command again
-    reads the log and runs only what is missing (a torn last line is ignored, and so
-    is an episode of other physics: see `sim_key`).
-    """
+    """Run the episodes, appending each finished one to `<json>.episodes.jsonl`
+    (`runtime.episode_log`: a resumed run runs only what the log lacks for today's physics)."""
     if not json_path:
         prepare_beds(sorted({t[0] for t in tasks}), workers)
         return run_tasks(_episode, tasks, workers, "check-sim episodes")
     log = Path(str(json_path) + ".episodes.jsonl")
-    done: dict[str, dict] = {}
-    if log.exists():
-        for line in log.read_text().splitlines():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if row.get("sim_key") == sim_key(row["terrain"]):
-                done[row["task_key"]] = row
+    done = read_log(log, lambda row: row.get("sim_key") == sim_key(row["terrain"]))
     todo = [t for t in tasks if _task_key(t) not in done]
     prepare_beds(sorted({t[0] for t in todo}), workers)  # a report rebuilt from the log settles nothing
-    log.parent.mkdir(parents=True, exist_ok=True)
-    torn = log.exists() and log.stat().st_size > 0 and not log.read_bytes().endswith(b"\n")
-    with log.open("a") as f:
-        if torn:
-            f.write("\n")  # a killed writer's half line stays on a line of its own
-
-        def record(row: dict) -> None:
-            f.write(json.dumps(row) + "\n")
-            f.flush()
-        for row in run_tasks(_episode, todo, workers, "check-sim episodes", on_result=record):
-            done[row["task_key"]] = row
+    for row in run_appending(_episode, todo, log, workers, "check-sim episodes"):
+        done[row["task_key"]] = row
     return [done[_task_key(t)] for t in tasks]
 
 

@@ -8,14 +8,20 @@ datasets' means therefore mostly compares their seeds. Here both demonstrators r
 the same seeds (those of the teleop dataset: `base_seed + TELEOP_SEED_OFFSET + i`, so the
 teleop side is exactly that dataset's episodes) and the verdict rests on the per-seed
 return difference, teleop minus scripted, with a 95% percentile bootstrap interval.
+With a log path every finished episode is appended to it, so a killed comparison
+(hours on the particle terrains) resumes where it stopped.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from ..data.collect import TELEOP_SEED_OFFSET, make_source_policy
+from ..envs.config import physics_key
 from ..policies.rollout import run_episode
+from ..runtime.episode_log import read_log, run_appending
 from ..runtime.parallel import env_for, run_tasks
 from .evaluate import trial_metrics
 from .stats import bootstrap_ci, cell_stats
@@ -23,11 +29,33 @@ from .stats import bootstrap_ci, cell_stats
 SOURCES = ("scripted", "teleop")
 
 
+def _task_key(task: tuple) -> str:
+    terrain, source, seed = task
+    return f"{terrain}/{source}/{seed}"
+
+
+def _sim_key(terrain: str, source: str) -> str:
+    """The physics and the demonstrator's version: a new operator model re-runs its episodes."""
+    return f"{physics_key(terrain)}/v{make_source_policy(source).version}"
+
+
 def _episode(task: tuple) -> dict:
     terrain, source, seed = task
     env = env_for(terrain)
     r = run_episode(env, make_source_policy(source), seed)
-    return {"terrain": terrain, "source": source, **trial_metrics(r, 1.0 / env.unwrapped.config.agent_rate_hz)}
+    return {"terrain": terrain, "source": source, **trial_metrics(r, 1.0 / env.unwrapped.config.agent_rate_hz),
+            "task_key": _task_key(task), "sim_key": _sim_key(terrain, source)}
+
+
+def _run(tasks: list, workers: int, log_path: str | None) -> list[dict]:
+    if log_path is None:
+        return run_tasks(_episode, tasks, workers, "demonstrators on shared seeds")
+    log = Path(log_path)
+    done = read_log(log, lambda row: row.get("sim_key") == _sim_key(row["terrain"], row["source"]))
+    todo = [t for t in tasks if _task_key(t) not in done]
+    for row in run_appending(_episode, todo, log, workers, "demonstrators on shared seeds"):
+        done[row["task_key"]] = row
+    return [done[_task_key(t)] for t in tasks]
 
 
 def _source_stats(trials: list[dict]) -> dict:
@@ -48,13 +76,17 @@ def paired_verdict(diff_low: float, diff_high: float) -> str:
     return "no difference"
 
 
-def compare_sources(terrains: list[str], episodes: int, workers: int, base_seed: int = 0) -> dict:
-    """Run both demonstrators on `episodes` shared seeds per terrain; per-terrain paired statistics."""
+def compare_sources(terrains: list[str], episodes: int, workers: int, base_seed: int = 0,
+                    log_path: str | None = None) -> dict:
+    """Run both demonstrators on `episodes` shared seeds per terrain; per-terrain paired statistics.
+
+    `log_path`: the episode log to resume from and append to (None: run everything).
+    """
     if episodes < 2:
         raise ValueError(f"episodes={episodes}: a paired interval needs at least 2 seeds per terrain.")
     seeds = [base_seed + TELEOP_SEED_OFFSET + i for i in range(episodes)]
     tasks = [(t, s, seed) for t in terrains for seed in seeds for s in SOURCES]
-    rows = run_tasks(_episode, tasks, workers, "demonstrators on shared seeds")
+    rows = _run(tasks, workers, log_path)
     report: dict = {"seeds": seeds, "terrains": {}, "definition": __doc__.split("\n\n")[1]}
     for t in terrains:
         by = {s: {r["seed"]: r for r in rows if r["terrain"] == t and r["source"] == s} for s in SOURCES}

@@ -1,0 +1,47 @@
+"""An append-only JSON-lines log of finished episodes, so hour-long measurements resume.
+
+check-sim and compare-sources run hundreds of episodes at 0.1-1x real time. Each result
+is appended as one line the moment it arrives; a killed run loses only the episodes in
+flight, and running the same command again runs only what the log lacks. A torn last
+line (a kill mid-write) is skipped, and a row recorded under other physics (its
+`sim_key` is not today's for its terrain) counts as missing, so results of different
+physics are never mixed.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+from .parallel import run_tasks
+
+
+def read_log(path: Path, is_current: Callable[[dict], bool]) -> dict[str, dict]:
+    """The log's rows by `task_key`, keeping those `is_current` accepts (later lines win)."""
+    done: dict[str, dict] = {}
+    if not path.exists():
+        return done
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a torn line left by a killed writer
+        if is_current(row):
+            done[row["task_key"]] = row
+    return done
+
+
+def run_appending(fn: Callable[[tuple], dict], tasks: list, path: Path, workers: int,
+                  description: str) -> list[dict]:
+    """Run `tasks` (in parallel when workers > 1), appending each result to `path` as it arrives."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torn = path.exists() and path.stat().st_size > 0 and not path.read_bytes().endswith(b"\n")
+    with path.open("a") as f:
+        if torn:
+            f.write("\n")  # a killed writer's half line stays on a line of its own
+
+        def record(row: dict) -> None:
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+        return run_tasks(fn, tasks, workers, description, on_result=record)
