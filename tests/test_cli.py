@@ -165,3 +165,13 @@ def test_check_sim_intervals_bracket_their_means():
     assert 0.8 < every["vertical_downward_jam_rate_ci95"][0] < 0.85  # Wilson: 20 of 20 is not certainty
     low, high = row["mean_max_contact_force_N_ci95"]
     assert low < row["mean_max_contact_force_N"] < high
+
+
+def test_bench_sim_reports_wall_and_cpu_realtime_factors(tmp_path):
+    out = tmp_path / "bench.json"
+    result = runner.invoke(app, ["bench", "sim", "--terrain", "sand", "--episodes", "1", "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    row = json.loads(out.read_text())["terrains"]["sand"]
+    assert row["sim_seconds"] > 1.0 and row["peak_rss_MB"] > 0
+    # One simulation thread: its CPU time cannot exceed its wall time (up to timer granularity).
+    assert row["realtime_factor_cpu"] >= 0.95 * row["realtime_factor"] > 0

@@ -124,7 +124,7 @@ def bench_sim_cmd(
         _fail(exc)
     report = bench_sim(names, episodes, json_path)
     table = Table(title="bench sim (one core)")
-    cols = ["realtime_factor", "ms_per_physics_step", "mj_step_share", "collision_share",
+    cols = ["realtime_factor", "realtime_factor_cpu", "ms_per_physics_step", "mj_step_share", "collision_share",
             "solver_share", "mean_contacts", "dynamic_particles", "peak_rss_MB"]
     table.add_column("terrain")
     for c in cols:

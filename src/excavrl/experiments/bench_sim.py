@@ -1,6 +1,11 @@
 """`excavrl bench sim`: real-time factor per terrain on one core, where the time goes,
 and the peak memory of one simulation process.
 
+The real-time factor is given twice: over wall time (what a user waits) and over this
+process's CPU time, which a shared virtual machine's stolen time or a busy neighbour
+cannot lower (on 2026-12-14 pea pebbles ran at 0.58x real time per CPU second while
+check-sim, beside other jobs on a host stealing CPU, had logged 0.11x of wall time).
+
 Each terrain runs in a fresh process (so its peak RSS is its own), scripted episodes on
 cached beds. Time split: MuJoCo's own timers (collision, constraint solver, rest of
 mj_step) versus everything else in the agent step (Python control loop, RFT, wrench).
@@ -27,7 +32,7 @@ def _bench_one(terrain: str, episodes: int, queue) -> None:
     env = env_for(terrain)
     base = env.unwrapped
     policy = make_policy("scripted")
-    sim = wall = step_s = coll_s = solver_s = 0.0
+    sim = wall = cpu = step_s = coll_s = solver_s = 0.0
     physics_steps = 0
     contacts = []
     for ep in range(episodes):
@@ -36,13 +41,14 @@ def _bench_one(terrain: str, episodes: int, queue) -> None:
         d = base.scene.data
         timers0 = [d.timer[i].duration for i in range(len(d.timer))]
         sim0 = d.time
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         done = False
         while not done:
             obs, r, term, trunc, info = env.step(policy.act(obs))
             contacts.append(d.ncon)
             done = term or trunc
         wall += time.perf_counter() - t0
+        cpu += time.process_time() - c0
         sim += d.time - sim0
         physics_steps += int(round((d.time - sim0) / base.scene.model.opt.timestep))
         T = mujoco.mjtTimer
@@ -53,6 +59,7 @@ def _bench_one(terrain: str, episodes: int, queue) -> None:
     queue.put({
         "terrain": terrain,
         "realtime_factor": sim / wall,
+        "realtime_factor_cpu": sim / max(cpu, 1e-9),
         "ms_per_physics_step": 1e3 * wall / max(physics_steps, 1),
         "mj_step_share": min(1.0, step_s / max(wall, 1e-9)) if step_s else None,
         "collision_share": coll_s / max(step_s, 1e-9) if step_s else None,
