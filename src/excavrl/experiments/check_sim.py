@@ -18,7 +18,7 @@ from ..envs import PenetrationConfig
 from ..envs.config import physics_key
 from ..policies.baselines import make_policy
 from ..policies.rollout import run_episode
-from ..runtime.episode_log import read_log, run_appending
+from ..runtime.episode_log import run_resumable
 from ..runtime.parallel import env_for, run_tasks
 from ..runtime.provenance import versions, write_json_atomic
 from ..scene.beds import get_bed
@@ -79,13 +79,10 @@ def _run_resumable(tasks: list, workers: int, json_path: str | None) -> list[dic
     if not json_path:
         prepare_beds(sorted({t[0] for t in tasks}), workers)
         return run_tasks(_episode, tasks, workers, "check-sim episodes")
-    log = Path(str(json_path) + ".episodes.jsonl")
-    done = read_log(log, lambda row: row.get("sim_key") == sim_key(row["terrain"]))
-    todo = [t for t in tasks if _task_key(t) not in done]
-    prepare_beds(sorted({t[0] for t in todo}), workers)  # a report rebuilt from the log settles nothing
-    for row in run_appending(_episode, todo, log, workers, "check-sim episodes"):
-        done[row["task_key"]] = row
-    return [done[_task_key(t)] for t in tasks]
+    return run_resumable(_episode, tasks, _task_key, Path(str(json_path) + ".episodes.jsonl"),
+                         lambda row: row.get("sim_key") == sim_key(row["terrain"]), workers, "check-sim episodes",
+                         # a report rebuilt from a complete log settles nothing
+                         before=lambda todo: prepare_beds(sorted({t[0] for t in todo}), workers))
 
 
 def _stats(rows: list[dict]) -> dict:

@@ -21,7 +21,7 @@ import numpy as np
 from ..data.collect import TELEOP_SEED_OFFSET, make_source_policy
 from ..envs.config import physics_key
 from ..policies.rollout import run_episode
-from ..runtime.episode_log import read_log, run_appending
+from ..runtime.episode_log import run_resumable
 from ..runtime.parallel import env_for, run_tasks
 from .evaluate import trial_metrics
 from .stats import bootstrap_ci, cell_stats
@@ -50,12 +50,9 @@ def _episode(task: tuple) -> dict:
 def _run(tasks: list, workers: int, log_path: str | None) -> list[dict]:
     if log_path is None:
         return run_tasks(_episode, tasks, workers, "demonstrators on shared seeds")
-    log = Path(log_path)
-    done = read_log(log, lambda row: row.get("sim_key") == _sim_key(row["terrain"], row["source"]))
-    todo = [t for t in tasks if _task_key(t) not in done]
-    for row in run_appending(_episode, todo, log, workers, "demonstrators on shared seeds"):
-        done[row["task_key"]] = row
-    return [done[_task_key(t)] for t in tasks]
+    return run_resumable(_episode, tasks, _task_key, Path(log_path),
+                         lambda row: row.get("sim_key") == _sim_key(row["terrain"], row["source"]), workers,
+                         "demonstrators on shared seeds")
 
 
 def _source_stats(trials: list[dict]) -> dict:

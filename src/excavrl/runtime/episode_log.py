@@ -45,3 +45,20 @@ def run_appending(fn: Callable[[tuple], dict], tasks: list, path: Path, workers:
             f.write(json.dumps(row) + "\n")
             f.flush()
         return run_tasks(fn, tasks, workers, description, on_result=record)
+
+
+def run_resumable(fn: Callable[[tuple], dict], tasks: list, task_key: Callable[[tuple], str], path: Path,
+                  is_current: Callable[[dict], bool], workers: int, description: str,
+                  before: Callable[[list], None] | None = None) -> list[dict]:
+    """Every task's row in task order, running only those the log at `path` lacks.
+
+    `fn(task)` returns a row carrying `task_key(task)` as "task_key"; `before(todo)` runs
+    first with the tasks left to run (e.g. to settle their beds).
+    """
+    done = read_log(path, is_current)
+    todo = [t for t in tasks if task_key(t) not in done]
+    if before is not None:
+        before(todo)
+    for row in run_appending(fn, todo, path, workers, description):
+        done[row["task_key"]] = row
+    return [done[task_key(t)] for t in tasks]
