@@ -1,5 +1,6 @@
 """Collection: deterministic whatever the worker count, resumable after SIGKILL, Minari-loadable."""
 
+import json
 import os
 import signal
 import subprocess
@@ -113,3 +114,18 @@ def test_remove_stale_drops_only_the_pairs_another_demonstrator_recorded(tmp_pat
     (ep,) = store.load_episodes("excavrl/sand/teleop-v0", tmp_path)
     assert ep.meta["demonstrator_version"] == SimulatedOperator.version
     assert [e.source for e in store.load_episodes("excavrl/sand/all-v0", tmp_path)] == ["scripted"] * 2 + ["teleop"]
+
+
+def test_collect_json_reports_throughput_and_the_hosts_steal(tmp_path):
+    from typer.testing import CliRunner
+
+    from excavrl.cli import app
+
+    out = tmp_path / "collect.json"
+    result = CliRunner().invoke(app, ["collect", "--terrain", "sand", "--source", "scripted", "--episodes", "2",
+                                      "--workers", "1", "--data-dir", str(tmp_path / "data"), "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    assert report["collected"] == 2 and report["transitions_total"] > 2
+    assert report["transitions_per_s"] == pytest.approx(report["transitions_total"] / report["wall_time_s"])
+    assert set(report["cpu_share"]) == {"steal_fraction", "busy_fraction"}

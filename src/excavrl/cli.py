@@ -208,7 +208,7 @@ def collect(
     from .data.collect import COLLECT_SOURCES, CollectionRequest, paper_requests
     from .data.collect import collect as run_collect
     from .data.store import DataError
-    from .runtime.provenance import versions, write_json_atomic
+    from .runtime.provenance import CPUShare, versions, write_json_atomic
     from .terrains import TRAINING_TERRAINS
 
     try:
@@ -220,7 +220,7 @@ def collect(
             names = list(TRAINING_TERRAINS) if terrain == "all" else _terrain_list(terrain)
             sources = COLLECT_SOURCES if source == "both" else (source,)
             requests = [CollectionRequest(t, s, episodes, seed) for t in names for s in sources]
-        t0 = time.perf_counter()
+        t0, share = time.perf_counter(), CPUShare()
         report = run_collect(requests, _data_dir(data_dir), workers or None)
     except (ValueError, DataError) as exc:
         _fail(exc)
@@ -237,6 +237,7 @@ def collect(
     if json_path:
         transitions = sum(r.get("transitions", 0) for r in report["stats"].values())
         write_json_atomic(json_path, {**report, "wall_time_s": wall, "transitions_total": transitions,
+                                      "transitions_per_s": transitions / max(wall, 1e-9), "cpu_share": share.result(),
                                       "requests": [r.__dict__ for r in requests], "versions": versions()})
         console.print(f"wrote {json_path}")
 
