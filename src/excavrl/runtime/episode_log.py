@@ -17,7 +17,7 @@ from pathlib import Path
 from .parallel import run_tasks
 
 
-def read_log(path: Path, is_current: Callable[[dict], bool]) -> dict[str, dict]:
+def _read_log(path: Path, is_current: Callable[[dict], bool]) -> dict[str, dict]:
     """The log's rows by `task_key`, keeping those `is_current` accepts (later lines win)."""
     done: dict[str, dict] = {}
     if not path.exists():
@@ -32,7 +32,7 @@ def read_log(path: Path, is_current: Callable[[dict], bool]) -> dict[str, dict]:
     return done
 
 
-def run_appending(fn: Callable[[tuple], dict], tasks: list, path: Path, workers: int,
+def _run_appending(fn: Callable[[tuple], dict], tasks: list, path: Path, workers: int,
                   description: str) -> list[dict]:
     """Run `tasks` (in parallel when workers > 1), appending each result to `path` as it arrives."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -55,10 +55,10 @@ def run_resumable(fn: Callable[[tuple], dict], tasks: list, task_key: Callable[[
     `fn(task)` returns a row carrying `task_key(task)` as "task_key"; `before(todo)` runs
     first with the tasks left to run (e.g. to settle their beds).
     """
-    done = read_log(path, is_current)
+    done = _read_log(path, is_current)
     todo = [t for t in tasks if task_key(t) not in done]
     if before is not None:
         before(todo)
-    for row in run_appending(fn, todo, path, workers, description):
+    for row in _run_appending(fn, todo, path, workers, description):
         done[row["task_key"]] = row
     return [done[task_key(t)] for t in tasks]
