@@ -92,3 +92,48 @@ def test_evaluate_cells_returns_each_cells_trials_in_seed_order(monkeypatch):
     assert {t["train_seed"] for t in out[("wood_blocks", "b", 1)]} == {1}
     assert ev.evaluate("sand", {"name": "a"}, [3], workers=1, train_seed=2)[0] == {
         "terrain": "sand", "seed": 3, "policy": "a", "train_seed": 2}
+
+
+def test_evaluate_cells_with_a_log_runs_only_the_trials_it_lacks(monkeypatch, tmp_path):
+    from excavrl.experiments import evaluate as ev
+
+    ran = []
+
+    def fake_trial(task):
+        terrain, spec, seed = task
+        ran.append(seed)
+        return {"terrain": terrain, "seed": seed, "return": -float(seed), "train_seed": None}
+
+    monkeypatch.setattr(ev, "_trial", fake_trial)
+    log = tmp_path / "trials.jsonl"
+    cells = {"a": ("sand", {"kind": "checkpoint", "path": "p", "z_demo": [0.5]}, 0)}
+    first = ev.evaluate_cells(cells, [7, 8], workers=1, log=log)
+    with log.open("a") as f:
+        f.write('{"task_key": "torn')  # a kill mid-write
+    out = ev.evaluate_cells(cells, [7, 8, 9], workers=1, log=log)
+    assert ran == [7, 8, 9]  # the two logged trials did not run again
+    assert out["a"][:2] == first["a"] and [t["seed"] for t in out["a"]] == [7, 8, 9]
+    assert "task_key" not in out["a"][0] and out["a"][2]["train_seed"] == 0
+    other = {"a": ("sand", {"kind": "checkpoint", "path": "p", "z_demo": [0.6]}, 0)}  # another policy: runs anew
+    ev.evaluate_cells(other, [7], workers=1, log=log)
+    assert ran == [7, 8, 9, 7]
+
+
+def test_a_finished_finetuning_job_is_kept_and_a_changed_one_runs_again(tmp_path):
+    from excavrl.experiments.reproduce import _finetune_record, _FinetuneJob, _run_finetune_job
+    from excavrl.runtime.provenance import write_json_atomic
+
+    def job(out, rounds):
+        return _FinetuneJob(str(out), {("sand", "scripted"): {2, 1}}, "iql", str(out / "policies/iql/sand/seed0"),
+                            "sand", ("sand",), False, str(out / "finetune/iql_finetuned/sand/seed0"), 0, rounds, 1)
+
+    done = job(tmp_path, 3)
+    write_json_atomic(tmp_path / "finetune/iql_finetuned/sand/seed0/done.json", {"job": _finetune_record(done)})
+    assert "done before, kept" in _run_finetune_job(done)
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    (tmp_path / "finetune").rename(moved / "finetune")
+    assert "done before, kept" in _run_finetune_job(job(moved, 3))  # paths are recorded relative to the run
+    with pytest.raises(Exception, match="seed0"):  # 4 rounds: not the job that finished; it loads its source
+        _run_finetune_job(job(moved, 4))
+    assert not (moved / "finetune/iql_finetuned/sand/seed0/done.json").exists()

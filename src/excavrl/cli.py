@@ -371,7 +371,8 @@ def data_compare_sources(
 @app.command()
 def reproduce(
     preset: Annotated[str, typer.Option(
-        help="quick (minutes) | standard (+ unseen fragmented rocks) | paper (full scale) | tiny (CI)")] = "quick",
+        help="quick (minutes) | standard (more data, red mulch unseen) | paper (full scale, fragmented rocks "
+             "unseen) | tiny (CI)")] = "quick",
     out: Annotated[str, typer.Option(help="Output folder (resumes a run of the same config).")] = "runs/quick",
     workers: Annotated[int, typer.Option(help="Worker processes for simulation (default: CPU cores).")] = 0,
 ) -> None:

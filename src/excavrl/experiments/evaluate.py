@@ -11,10 +11,12 @@ contact point for every method): comparisons between methods are paired.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 
 from ..policies.rollout import run_episode
+from ..runtime.episode_log import run_resumable
 from ..runtime.parallel import env_for, run_tasks
 
 EVAL_SEED_OFFSET = 5_000_000  # disjoint from collection (0.., 1_000_000.., 2_000_000..)
@@ -72,17 +74,34 @@ def evaluate(terrain: str, spec: dict, seeds: list[int], workers: int, descripti
     return evaluate_cells({"cell": (terrain, spec, train_seed)}, seeds, workers, description)["cell"]
 
 
-def evaluate_cells(cells: dict, seeds: list[int], workers: int, description: str = "evaluate") -> dict:
+def evaluate_cells(cells: dict, seeds: list[int], workers: int, description: str = "evaluate",
+                   log: str | Path | None = None) -> dict:
     """Every trial of many cells in one worker pool: {name: (terrain, spec, train_seed)} -> {name: trials}.
 
     One pool for all: workers stay busy across cells (a pool per cell of 3 trials on 2
     workers leaves one idle for a third of the time) and start, import and build their
-    environments once.
+    environments once. With `log` (a JSON-lines file), each finished trial is appended
+    there and a rerun runs only the trials it lacks: an evaluation of an hour or more
+    survives a kill. A trial is keyed by its terrain, policy spec (checkpoint path and
+    z_demo included) and seed, so a trial of another policy is never taken for this one.
     """
     tasks = [(terrain, spec, s) for terrain, spec, _ in cells.values() for s in seeds]
-    trials = run_tasks(_trial, tasks, workers, description, start_method="forkserver")
+    if log is None:
+        trials = run_tasks(_trial, tasks, workers, description, start_method="forkserver")
+    else:
+        rows = run_resumable(_logged_trial, tasks, _trial_key, Path(log), lambda row: True, workers, description,
+                             start_method="forkserver")
+        trials = [{k: v for k, v in row.items() if k != "task_key"} for row in rows]
     out, i = {}, 0
     for name, (_, _, train_seed) in cells.items():
         out[name] = [{**t, "train_seed": train_seed} for t in trials[i:i + len(seeds)]]
         i += len(seeds)
     return out
+
+
+def _trial_key(task: tuple) -> str:
+    return json.dumps(task, sort_keys=True)
+
+
+def _logged_trial(task: tuple) -> dict:
+    return {"task_key": _trial_key(task), **_trial(task)}

@@ -308,7 +308,8 @@ class Pipeline:
                     for s in c.train_seeds:
                         path = str(self._policy_dir(method, dir_terrain, s))
                         runs[(terrain, method, s)] = (terrain, {"kind": "checkpoint", "path": path, "z_demo": z}, s)
-            trials = evaluate_cells(runs, eval_seeds(c.eval_trials), self.workers, "evaluate (every cell)")
+            trials = evaluate_cells(runs, eval_seeds(c.eval_trials), self.workers, "evaluate (every cell)",
+                                    log=folder / "trials.jsonl")
             cells: dict = {terrain: {} for terrain in c.training_terrains + c.held_out_terrains}
             for (terrain, method, _), tr in trials.items():  # seeds of one method in order: seed 0's trials first
                 cells[terrain].setdefault(method, []).extend(tr)
@@ -459,19 +460,31 @@ def _run_finetune_job(job: _FinetuneJob) -> str:
     from ..learning import FinetuneConfig, finetune, load_agent
 
     t0 = time.perf_counter()
-    out = Path(job.out)
+    out, dest = Path(job.out), Path(job.dest)
+    done = dest / "done.json"  # a finished job of a stage that was interrupted later is kept
+    if done.exists() and json.loads(done.read_text())["job"] == _finetune_record(job):
+        return f"fine-tuned {job.kind} on {job.terrain}, seed {job.seed}: done before, kept"
+    if dest.exists():
+        shutil.rmtree(dest)  # a job killed mid-way does not resume (online episodes): start it again
     with torch_threads(job.threads):
         agent, enc, _ = load_agent(job.source)
         offline = ([ep for t in job.training_terrains for ep in _episodes_of(out, job.seeds, t)]
                    if job.kind == "general" else _episodes_of(out, job.seeds, job.terrain))
         if job.held_out:
             offline = offline + _episodes_of(out, job.seeds, job.terrain, "scripted")  # its z_demo comes from these
-        dest = Path(job.dest)
-        if dest.exists():
-            shutil.rmtree(dest)  # fine-tuning does not resume inside a run: start it again
         finetune(agent, _online_collector(job.terrain, job.seed), offline, job.terrain, dest,
                  FinetuneConfig(rounds=job.rounds, seed=job.seed), encoders=enc)
+        write_json_atomic(done, {"job": _finetune_record(job), "wall_s": time.perf_counter() - t0})
     return f"fine-tuned {job.kind} on {job.terrain}, seed {job.seed}: {time.perf_counter() - t0:.0f} s"
+
+
+def _finetune_record(job: _FinetuneJob) -> dict:
+    """What a finished fine-tuning depended on, as JSON: paths relative to the run (a moved run
+    folder keeps its jobs); threads aside (they do not change the result)."""
+    rec = {k: v for k, v in dataclasses.asdict(job).items() if k not in ("out", "seeds", "threads")}
+    rec.update(source=os.path.relpath(job.source, job.out), dest=os.path.relpath(job.dest, job.out))
+    rec["seeds"] = sorted([t, s, sorted(v)] for (t, s), v in job.seeds.items())
+    return json.loads(json.dumps(rec))
 
 
 def _filmstrip_job(task: tuple) -> tuple[str, str, str | None]:

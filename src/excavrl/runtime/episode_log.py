@@ -33,7 +33,7 @@ def _read_log(path: Path, is_current: Callable[[dict], bool]) -> dict[str, dict]
 
 
 def _run_appending(fn: Callable[[tuple], dict], tasks: list, path: Path, workers: int,
-                  description: str) -> list[dict]:
+                   description: str, start_method: str) -> list[dict]:
     """Run `tasks` (in parallel when workers > 1), appending each result to `path` as it arrives."""
     path.parent.mkdir(parents=True, exist_ok=True)
     torn = path.exists() and path.stat().st_size > 0 and not path.read_bytes().endswith(b"\n")
@@ -44,21 +44,23 @@ def _run_appending(fn: Callable[[tuple], dict], tasks: list, path: Path, workers
         def record(row: dict) -> None:
             f.write(json.dumps(row) + "\n")
             f.flush()
-        return run_tasks(fn, tasks, workers, description, on_result=record)
+        return run_tasks(fn, tasks, workers, description, on_result=record, start_method=start_method,
+                         unordered=True)
 
 
 def run_resumable(fn: Callable[[tuple], dict], tasks: list, task_key: Callable[[tuple], str], path: Path,
                   is_current: Callable[[dict], bool], workers: int, description: str,
-                  before: Callable[[list], None] | None = None) -> list[dict]:
+                  before: Callable[[list], None] | None = None, start_method: str = "fork") -> list[dict]:
     """Every task's row in task order, running only those the log at `path` lacks.
 
     `fn(task)` returns a row carrying `task_key(task)` as "task_key"; `before(todo)` runs
-    first with the tasks left to run (e.g. to settle their beds).
+    first with the tasks left to run (e.g. to settle their beds). `start_method` as in
+    `run_tasks` ("forkserver" once this process has run torch).
     """
     done = _read_log(path, is_current)
     todo = [t for t in tasks if task_key(t) not in done]
     if before is not None:
         before(todo)
-    for row in _run_appending(fn, todo, path, workers, description):
+    for row in _run_appending(fn, todo, path, workers, description, start_method):
         done[row["task_key"]] = row
     return [done[task_key(t)] for t in tasks]

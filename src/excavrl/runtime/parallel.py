@@ -44,13 +44,15 @@ def env_for(terrain: str):
 
 
 def run_tasks(fn: Callable, tasks: Iterable, workers: int, description: str,
-              on_result: Callable | None = None, start_method: str = "fork") -> list:
+              on_result: Callable | None = None, start_method: str = "fork", unordered: bool = False) -> list:
     """Map `fn` over tasks (in a pool when workers > 1), showing a progress bar.
 
     `start_method="forkserver"` once this process has run torch: its OpenMP thread pool
     does not survive a fork (the child can hang); forkserver children start clean.
 
-    `on_result` sees each result as it arrives (in task order), e.g. to log it.
+    `on_result` sees each result as it arrives (in task order), e.g. to log it;
+    `unordered=True` hands results over as they finish (a log then loses only what is in
+    flight, not the finished tasks queued behind a slow one) and returns them in that order.
     """
     tasks = list(tasks)
     results = []
@@ -64,7 +66,7 @@ def run_tasks(fn: Callable, tasks: Iterable, workers: int, description: str,
                 progress.advance(bar)
         else:
             with mp.get_context(start_method).Pool(workers) as pool:
-                for r in pool.imap(fn, tasks):
+                for r in (pool.imap_unordered if unordered else pool.imap)(fn, tasks):
                     results.append(r)
                     if on_result is not None:
                         on_result(r)
