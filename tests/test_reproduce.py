@@ -137,3 +137,19 @@ def test_a_finished_finetuning_job_is_kept_and_a_changed_one_runs_again(tmp_path
     with pytest.raises(Exception, match="seed0"):  # 4 rounds: not the job that finished; it loads its source
         _run_finetune_job(job(moved, 4))
     assert not (moved / "finetune/iql_finetuned/sand/seed0/done.json").exists()
+
+
+def test_checkpoint_spec_keys_trials_to_the_weights(tmp_path):
+    import torch
+
+    from excavrl.experiments.evaluate import checkpoint_spec
+    from excavrl.learning.checkpoint import CheckpointError, save_run_checkpoint, step_dir
+
+    with pytest.raises(CheckpointError, match="no checkpoint here"):
+        checkpoint_spec(tmp_path, None)
+    save_run_checkpoint(tmp_path, 1, {"w": torch.zeros(3)}, {"algo": "bc"})
+    first = checkpoint_spec(tmp_path, [0.5])
+    assert first["kind"] == "checkpoint" and first["z_demo"] == [0.5]
+    assert checkpoint_spec(step_dir(tmp_path, 1), [0.5])["weights"] == first["weights"]
+    save_run_checkpoint(tmp_path, 2, {"w": torch.ones(3)}, {"algo": "bc"})  # newer weights: another policy
+    assert checkpoint_spec(tmp_path, [0.5])["weights"] != first["weights"]

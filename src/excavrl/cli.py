@@ -519,7 +519,7 @@ def evaluate(
     from pathlib import Path
 
     from .data.store import staged_episodes
-    from .experiments.evaluate import eval_seeds
+    from .experiments.evaluate import checkpoint_spec, eval_seeds
     from .experiments.evaluate import evaluate as run_evaluate
     from .experiments.stats import cell_stats
     from .runtime.parallel import default_workers
@@ -540,7 +540,7 @@ def evaluate(
                 z = [float(v) for v in enc.z_demo(demos)]
             elif enc is not None:
                 z = meta["z_demo_by_terrain"][terrain]["z_demo"]
-            spec = {"kind": "checkpoint", "path": str(Path(policy).resolve()), "z_demo": z}
+            spec = checkpoint_spec(policy, z)
         else:
             from .policies.baselines import make_policy
 

@@ -3,7 +3,8 @@
 A *policy spec* names what to run, so worker processes can build it themselves:
     {"kind": "baseline", "name": "vertical_downward" | "scripted"}
     {"kind": "demonstrator", "name": "scripted" | "teleop"}  (the datasets' demonstrators)
-    {"kind": "checkpoint", "path": <checkpoint dir>, "z_demo": [floats] | None}
+    {"kind": "checkpoint", "path": <checkpoint dir>, "z_demo": [floats] | None, "weights": sha256}
+    (`checkpoint_spec` builds the last: the weights' hash keys logged trials to these weights)
 Trial i of a terrain always uses seed EVAL_SEED_OFFSET + i (the same bed and first
 contact point for every method): comparisons between methods are paired.
 """
@@ -25,6 +26,22 @@ _POLICIES: dict[str, object] = {}
 
 def eval_seeds(trials: int, offset: int = 0) -> list[int]:
     return [EVAL_SEED_OFFSET + offset + i for i in range(trials)]
+
+
+def checkpoint_spec(path: str | Path, z_demo) -> dict:
+    """The spec of a policy checkpoint (a checkpoint or run folder), with the hash of its weights."""
+    import hashlib
+
+    from ..learning.checkpoint import WEIGHTS_FILE, CheckpointError, latest_checkpoint
+
+    path = Path(path).resolve()
+    ckpt = path if (path / WEIGHTS_FILE).exists() else latest_checkpoint(path)
+    if ckpt is None:
+        raise CheckpointError(f"{path}: no checkpoint here (expected {WEIGHTS_FILE}, or a run folder with "
+                              "checkpoints/step_<N>/).")
+    digest = hashlib.sha256((ckpt / WEIGHTS_FILE).read_bytes()).hexdigest()[:16]
+    return {"kind": "checkpoint", "path": str(path), "z_demo": None if z_demo is None else list(z_demo),
+            "weights": digest}
 
 
 def build_policy(spec: dict):

@@ -283,7 +283,7 @@ class Pipeline:
         return np.asarray(z1).tolist(), [str(t) for t in t1], probe
 
     def evaluate(self) -> dict:
-        from .evaluate import eval_seeds, evaluate_cells
+        from .evaluate import checkpoint_spec, eval_seeds, evaluate_cells
 
         c = self.cfg
         key = {"finetune": self.hashes["finetune"], "trials": c.eval_trials}
@@ -306,8 +306,8 @@ class Pipeline:
                     methods = [("bc", terrain), ("iql", terrain), ("iql_finetuned", terrain)] + methods
                 for method, dir_terrain in methods:
                     for s in c.train_seeds:
-                        path = str(self._policy_dir(method, dir_terrain, s))
-                        runs[(terrain, method, s)] = (terrain, {"kind": "checkpoint", "path": path, "z_demo": z}, s)
+                        runs[(terrain, method, s)] = (terrain, checkpoint_spec(self._policy_dir(method, dir_terrain, s),
+                                                                               z), s)
             trials = evaluate_cells(runs, eval_seeds(c.eval_trials), self.workers, "evaluate (every cell)",
                                     log=folder / "trials.jsonl")
             cells: dict = {terrain: {} for terrain in c.training_terrains + c.held_out_terrains}
