@@ -1,0 +1,101 @@
+"""Issue 4's offline claims on the paper-scale datasets, in the time one sitting has.
+
+The paper preset (`excavrl reproduce --preset paper`) needs about 5 hours on this 2-core
+machine, more than a session here lasts, and its checkpoints do not survive a session.
+This script runs its offline part on the same run folder: per-terrain IQL and BC for the
+three training seeds with the paper preset's settings, in the pipeline's own folders and
+through the pipeline's own training job (so `reproduce` later finds them done), then
+evaluates both on the 10 shared evaluation seeds per terrain. Fine-tuning and the general
+policy are left to the full preset.
+
+    python docs/results/paper-scale/offline.py RUN OUT [--trials 10] [--workers 2]
+
+RUN: a paper-preset run folder whose data and encoders stages are done (stop the
+pipeline when `RUN/stages/encoders.json` appears). OUT gets trials.jsonl (every trial,
+appended as it finishes; rerunning resumes), cells.json, summary.json (cell statistics
+beside the datasets' own demonstration statistics) and table.md. Every step resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from excavrl.experiments.evaluate import checkpoint_spec, eval_seeds, evaluate_cells
+from excavrl.experiments.reproduce import Pipeline, _job_threads, _run_train_job, _TrainJob, preset
+from excavrl.experiments.stats import cell_stats
+from excavrl.runtime.parallel import run_tasks
+from excavrl.runtime.provenance import versions, write_json_atomic
+
+METHODS = ("iql", "bc")
+
+
+def demo_stats(episodes) -> dict:
+    """The demonstrations' own averages, measured like a trial (duration at 10 Hz, |F_xz| per step)."""
+    trials = [{"return": ep.episode_return, "jammed": ep.jammed, "success": ep.success, "train_seed": None,
+               "duration_s": 0.1 * ep.length,
+               "mean_contact_force_N": float(np.mean(np.hypot(ep.infos["wrench"][1:, 0], ep.infos["wrench"][1:, 1]))),
+               "max_contact_force_N": float(ep.infos["max_contact_force_N"][-1])} for ep in episodes]
+    return cell_stats(trials)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run")
+    ap.add_argument("out")
+    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--preset", default="paper", help="the run's preset (tiny: to try this script in a minute)")
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    pipe = Pipeline(preset(args.preset), Path(args.run), workers=args.workers)
+    pipe.data()  # both report "up to date" (else they would run here), and set the run's seeds and hashes
+    pipe.encoders()
+    c = pipe.cfg
+    settings = {"steps": c.iql_steps, "log_every": max(1, c.iql_steps // 50),
+                "checkpoint_every": max(1, c.iql_steps // 4)}
+    bc = {"steps": c.bc_steps, "log_every": max(1, c.bc_steps // 50), "checkpoint_every": max(1, c.bc_steps // 4)}
+    jobs = [(m, t, s) for m in METHODS for s in c.train_seeds for t in c.training_terrains]
+    tasks = [_TrainJob(str(pipe.out), pipe._seeds, m, (t,), str(pipe._policy_dir(m, t, s)), s,
+                       bc if m == "bc" else settings, _job_threads(args.workers, len(jobs))) for m, t, s in jobs]
+    run_tasks(_run_train_job, tasks, args.workers, "IQL and BC per terrain", on_result=print,
+              start_method="forkserver")
+
+    cells = {}
+    for t in c.training_terrains:
+        z = pipe._z_demo(t)
+        for m in METHODS:
+            for s in c.train_seeds:
+                cells[(t, m, s)] = (t, checkpoint_spec(pipe._policy_dir(m, t, s), z), s)
+    # Half the trials first, then the rest: a run cut short leaves every cell with some trials.
+    for n in sorted({max(1, args.trials // 2), args.trials}):
+        trials = evaluate_cells(cells, eval_seeds(n), args.workers, f"evaluate {n} trials per cell",
+                                log=out / "trials.jsonl")
+    table: dict = {t: {} for t in c.training_terrains}
+    for (t, m, _), tr in trials.items():
+        table[t].setdefault(m, []).extend(tr)
+    write_json_atomic(out / "cells.json", table)
+    summary = {"config": c.to_dict(), "versions": versions(), "trials_per_cell_and_seed": args.trials, "cells": {}}
+    lines = ["| terrain | method | n | return mean ± std | return IQM | success | jams | duration (s) | "
+             "mean force (N) | max force (N) |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for t in c.training_terrains:
+        rows = {m: cell_stats(table[t][m]) for m in METHODS}
+        for src in ("scripted", "teleop"):
+            rows[f"demos_{src} (dataset)"] = demo_stats(pipe.episodes(t, src))
+        summary["cells"][t] = rows
+        for m, st in rows.items():
+            f = {k: "-" if v is None else f"{v:.{2 if k == 'duration_mean_s' else 1}f}" for k, v in st.items()
+                 if isinstance(v, float | None)}
+            lines.append(f"| {t} | {m} | {st['n']} | {f['return_mean']} ± {f['return_std']} | {f['return_iqm']} | "
+                         f"{st['success_rate']:.2f} | {st['n_jammed']} | {f['duration_mean_s']} | "
+                         f"{f['contact_force_mean_N']} | {f['max_contact_force_max_N']} |")
+    write_json_atomic(out / "summary.json", summary)
+    (out / "table.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
