@@ -13,9 +13,12 @@ Stages, in order (each writes under `<out>/<stage>/`):
     report      results.json, tables, figures, report.md/html (experiments.report)
 A stage is skipped when `<out>/stages/<stage>.json` records the hash of its inputs
 (its settings and the hashes of the stages it depends on); otherwise its folder is
-cleared and it runs again. So an interrupted run resumes where it stopped (the data
-stage and the trainers also resume inside themselves), changing one setting re-runs
-only what depends on it, and outputs of different configs are never mixed.
+cleared and it runs again. So an interrupted run resumes where it stopped, changing one
+setting re-runs only what depends on it, and outputs of different configs are never
+mixed. Inside a stage: the data stage keeps every committed episode, the trainers resume
+from their newest checkpoint, a finished fine-tuning job is kept (`done.json`; one killed
+mid-way starts again) and the evaluation logs each trial (`evaluate/trials.jsonl`, keyed
+by policy weights, z_demo and seed) and runs only the trials it lacks.
 """
 
 from __future__ import annotations
