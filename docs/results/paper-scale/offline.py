@@ -10,8 +10,9 @@ policy are left to the full preset.
 
     python docs/results/paper-scale/offline.py RUN OUT [--trials 10] [--workers 2]
 
-RUN: a paper-preset run folder whose data and encoders stages are done (stop the
-pipeline when `RUN/stages/encoders.json` appears). OUT gets trials.jsonl (every trial,
+RUN: a paper-preset run folder (the pipeline stopped once the training terrains' episodes
+are in; their data stage is finished here, without the held-out terrain's demos, which
+only the general policy needs, and the encoders are trained as the pipeline would). OUT gets trials.jsonl (every trial,
 appended as it finishes; rerunning resumes), cells.json, summary.json (cell statistics
 beside the datasets' own demonstration statistics) and table.md. Every step resumes.
 """
@@ -19,6 +20,7 @@ beside the datasets' own demonstration statistics) and table.md. Every step resu
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -51,8 +53,9 @@ def main() -> None:
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    pipe = Pipeline(preset(args.preset), Path(args.run), workers=args.workers)
-    pipe.data()  # both report "up to date" (else they would run here), and set the run's seeds and hashes
+    cfg = dataclasses.replace(preset(args.preset), held_out_terrains=())
+    pipe = Pipeline(cfg, Path(args.run), workers=args.workers)
+    pipe.data()  # the training terrains' episodes (collected, or resumed); sets the run's seeds and hashes
     pipe.encoders()
     c = pipe.cfg
     settings = {"steps": c.iql_steps, "log_every": max(1, c.iql_steps // 50),
@@ -70,8 +73,8 @@ def main() -> None:
         for m in METHODS:
             for s in c.train_seeds:
                 cells[(t, m, s)] = (t, checkpoint_spec(pipe._policy_dir(m, t, s), z), s)
-    # Half the trials first, then the rest: a run cut short leaves every cell with some trials.
-    for n in sorted({max(1, args.trials // 2), args.trials}):
+    # A few trials first, then the rest: a run cut short leaves every cell with some trials.
+    for n in sorted({min(3, args.trials), args.trials}):
         trials = evaluate_cells(cells, eval_seeds(n), args.workers, f"evaluate {n} trials per cell",
                                 log=out / "trials.jsonl")
     table: dict = {t: {} for t in c.training_terrains}
