@@ -21,11 +21,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
 
-from excavrl.experiments.evaluate import checkpoint_spec, eval_seeds, evaluate_cells
+from excavrl.experiments.evaluate import _trial_key, checkpoint_spec, eval_seeds, evaluate_cells
 from excavrl.experiments.reproduce import Pipeline, _job_threads, _run_train_job, _TrainJob, preset
 from excavrl.experiments.stats import cell_stats
 from excavrl.runtime.parallel import run_tasks
@@ -49,6 +50,8 @@ def main() -> None:
     ap.add_argument("out")
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--summarize", action="store_true",
+                    help="train and run nothing: summarize the trials the log holds so far (a run still going)")
     ap.add_argument("--preset", default="paper", help="the run's preset (tiny: to try this script in a minute)")
     args = ap.parse_args()
     out = Path(args.out)
@@ -64,8 +67,9 @@ def main() -> None:
     jobs = [(m, t, s) for m in METHODS for s in c.train_seeds for t in c.training_terrains]
     tasks = [_TrainJob(str(pipe.out), pipe._seeds, m, (t,), str(pipe._policy_dir(m, t, s)), s,
                        bc if m == "bc" else settings, _job_threads(args.workers, len(jobs))) for m, t, s in jobs]
-    run_tasks(_run_train_job, tasks, args.workers, "IQL and BC per terrain", on_result=print,
-              start_method="forkserver")
+    if not args.summarize:
+        run_tasks(_run_train_job, tasks, args.workers, "IQL and BC per terrain", on_result=print,
+                  start_method="forkserver")
 
     cells = {}
     for t in c.training_terrains:
@@ -74,14 +78,26 @@ def main() -> None:
             for s in c.train_seeds:
                 cells[(t, m, s)] = (t, checkpoint_spec(pipe._policy_dir(m, t, s), z), s)
     # A few trials first, then the rest: a run cut short leaves every cell with some trials.
-    for n in sorted({min(3, args.trials), args.trials}):
-        trials = evaluate_cells(cells, eval_seeds(n), args.workers, f"evaluate {n} trials per cell",
-                                log=out / "trials.jsonl")
+    if args.summarize:
+        logged = {}
+        for line in (out / "trials.jsonl").read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            logged[row.pop("task_key")] = row
+        trials = {k: [{**logged[key], "train_seed": sp[2]} for seed in eval_seeds(args.trials)
+                      if (key := _trial_key((sp[0], sp[1], seed))) in logged] for k, sp in cells.items()}
+    else:
+        for n in sorted({min(3, args.trials), args.trials}):
+            trials = evaluate_cells(cells, eval_seeds(n), args.workers, f"evaluate {n} trials per cell",
+                                    log=out / "trials.jsonl")
     table: dict = {t: {} for t in c.training_terrains}
     for (t, m, _), tr in trials.items():
         table[t].setdefault(m, []).extend(tr)
     write_json_atomic(out / "cells.json", table)
-    summary = {"config": c.to_dict(), "versions": versions(), "trials_per_cell_and_seed": args.trials, "cells": {}}
+    summary = {"config": c.to_dict(), "versions": versions(), "trials_per_cell_and_seed_asked": args.trials,
+               "cells": {}}
     lines = ["| terrain | method | n | return mean ± std | return IQM | success | jams | duration (s) | "
              "mean force (N) | max force (N) |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for t in c.training_terrains:
@@ -90,10 +106,10 @@ def main() -> None:
             rows[f"demos_{src} (dataset)"] = demo_stats(pipe.episodes(t, src))
         summary["cells"][t] = rows
         for m, st in rows.items():
-            f = {k: "-" if v is None else f"{v:.{2 if k == 'duration_mean_s' else 1}f}" for k, v in st.items()
-                 if isinstance(v, float | None)}
+            f = {k: "-" if v is None else f"{v:.{2 if k in ('duration_mean_s', 'success_rate') else 1}f}"
+                 for k, v in st.items() if isinstance(v, float | None)}
             lines.append(f"| {t} | {m} | {st['n']} | {f['return_mean']} ± {f['return_std']} | {f['return_iqm']} | "
-                         f"{st['success_rate']:.2f} | {st['n_jammed']} | {f['duration_mean_s']} | "
+                         f"{f['success_rate']} | {st['n_jammed']} | {f['duration_mean_s']} | "
                          f"{f['contact_force_mean_N']} | {f['max_contact_force_max_N']} |")
     write_json_atomic(out / "summary.json", summary)
     (out / "table.md").write_text("\n".join(lines) + "\n")
