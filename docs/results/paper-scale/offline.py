@@ -10,11 +10,12 @@ policy are left to the full preset.
 
     python docs/results/paper-scale/offline.py RUN OUT [--trials 10] [--workers 2]
 
-RUN: a paper-preset run folder (the pipeline stopped once the training terrains' episodes
-are in; their data stage is finished here, without the held-out terrain's demos, which
-only the general policy needs, and the encoders are trained as the pipeline would). OUT gets trials.jsonl (every trial,
-appended as it finishes; rerunning resumes), cells.json, summary.json (cell statistics
-beside the datasets' own demonstration statistics) and table.md. Every step resumes.
+RUN: a paper-preset run folder (the pipeline may stop once the training terrains' episodes
+are in: the data stage is finished here without the held-out terrain's demos, which only
+the general policy needs, and the encoders are trained as the pipeline would). OUT gets
+trials.jsonl (every trial, appended as it finishes; rerunning resumes), cells.json,
+summary.json (cell statistics beside the datasets' own demonstration statistics) and
+table.md. The training settings repeat `Pipeline.policies`' (a near-copy: keep them equal).
 """
 
 from __future__ import annotations

@@ -99,8 +99,8 @@ def evaluate_cells(cells: dict, seeds: list[int], workers: int, description: str
     workers leaves one idle for a third of the time) and start, import and build their
     environments once. With `log` (a JSON-lines file), each finished trial is appended
     there and a rerun runs only the trials it lacks: an evaluation of an hour or more
-    survives a kill. A trial is keyed by its terrain, policy spec (checkpoint path and
-    z_demo included) and seed, so a trial of another policy is never taken for this one.
+    survives a kill. A trial is keyed by its terrain, policy spec (checkpoint path, weights
+    hash and z_demo included) and seed, so a trial of another policy is never taken for this one.
     """
     tasks = [(terrain, spec, s) for terrain, spec, _ in cells.values() for s in seeds]
     if log is None:
