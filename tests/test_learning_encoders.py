@@ -11,10 +11,14 @@ from excavrl.data.episodes import OBS_NAMES
 from excavrl.learning.diagnostics import linear_probe, pca_2d
 from excavrl.learning.encoders import (
     ContextEncoders,
+    ContextSets,
     DemoPool,
     EncoderConfig,
+    PaddedEpisodes,
+    demo_vae_loss,
     gaussian_kl,
     product_of_gaussians,
+    trajectory_vae_loss,
 )
 from excavrl.learning.normalization import Normalizer
 from excavrl.learning.synthetic import synthetic_episodes
@@ -132,6 +136,41 @@ def test_train_encoders_learns_and_writes_its_files(tmp_path, episodes):
     again = load_encoders(tmp_path)
     assert again.fingerprint() == enc.fingerprint()
     np.testing.assert_array_equal(again.z_demo(episodes[:3]), enc.z_demo(episodes[:3]))
+
+
+def test_trajectory_loss_decodes_the_next_horizon_transitions_from_each_z_t(encoders, episodes):
+    # Episodes of different lengths, so the padding and the episode ends are exercised.
+    eps = [episodes[0], synthetic_episodes(1, ("hard",), length=12, seed=5)[0]]
+    assert eps[0].length != eps[1].length
+    batch = PaddedEpisodes.build(eps, encoders.context_norm)
+    horizon = 4
+    loss, info = trajectory_vae_loss(encoders.traj, batch, 0.5, horizon, torch.Generator().manual_seed(3))
+    mu, logvar, _ = encoders.traj.posterior(batch.contexts)
+    mu, logvar = mu[:, :-1], logvar[:, :-1]
+    z = mu + torch.randn(mu.shape, generator=torch.Generator().manual_seed(3)) * torch.exp(0.5 * logvar)
+    per_z, next_only, kls = [], [], []
+    for i, ep in enumerate(eps):
+        for t in range(ep.length):
+            err = [float((encoders.traj.decode(z[i, t], batch.contexts[i, t + h], batch.actions[i, t + h])
+                          - batch.contexts[i, t + h + 1]).square().sum())
+                   for h in range(horizon) if t + h < ep.length]
+            per_z.append(sum(err))
+            next_only.append(err[0])
+            kls.append(float(gaussian_kl(mu[i, t], logvar[i, t])))
+    assert float(info["recon"]) == pytest.approx(np.mean(per_z), rel=1e-5)
+    assert float(info["recon_next"]) == pytest.approx(np.mean(next_only), rel=1e-5)
+    assert float(loss) == pytest.approx(np.mean(per_z) + 0.5 * np.mean(kls), rel=1e-5)
+    one, _ = trajectory_vae_loss(encoders.traj, batch, 0.5, 1, torch.Generator().manual_seed(3))
+    assert float(one) == pytest.approx(np.mean(next_only) + 0.5 * np.mean(kls), rel=1e-5)
+
+
+def test_demo_loss_sums_the_target_demos_error_over_its_steps(encoders, episodes):
+    demos = PaddedEpisodes.build(episodes, encoders.context_norm)
+    sets = ContextSets(members=torch.tensor([[0, 1], [7, 7]]), mask=torch.tensor([[1.0, 1.0], [1.0, 0.0]]),
+                       targets=torch.tensor([2, 8]))
+    _, info = demo_vae_loss(encoders.demo, demos, sets, 0.0, torch.Generator().manual_seed(0))
+    steps = demos.lengths[sets.targets].float()
+    assert float(info["recon"]) == pytest.approx(float(info["recon_per_step"]) * float(steps.mean()), rel=1e-5)
 
 
 def test_linear_probe_separates_separable_latents_and_not_noise():

@@ -15,7 +15,7 @@ are in: the data stage is finished here without the held-out terrain's demos, wh
 the general policy needs, and the encoders are trained as the pipeline would). OUT gets
 trials.jsonl (every trial, appended as it finishes; rerunning resumes), cells.json,
 summary.json (cell statistics beside the datasets' own demonstration statistics) and
-table.md. The training settings repeat `Pipeline.policies`' (a near-copy: keep them equal).
+table.md. The trainings are the pipeline's own jobs (`Pipeline.train_task`).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from excavrl.experiments.evaluate import _trial_key, checkpoint_spec, eval_seeds, evaluate_cells
-from excavrl.experiments.reproduce import Pipeline, _job_threads, _run_train_job, _TrainJob, preset
+from excavrl.experiments.reproduce import Pipeline, _run_train_job, preset
 from excavrl.experiments.stats import cell_stats
 from excavrl.runtime.parallel import run_tasks
 from excavrl.runtime.provenance import versions, write_json_atomic
@@ -62,12 +62,8 @@ def main() -> None:
     pipe.data()  # the training terrains' episodes (collected, or resumed); sets the run's seeds and hashes
     pipe.encoders()
     c = pipe.cfg
-    settings = {"steps": c.iql_steps, "log_every": max(1, c.iql_steps // 50),
-                "checkpoint_every": max(1, c.iql_steps // 4)}
-    bc = {"steps": c.bc_steps, "log_every": max(1, c.bc_steps // 50), "checkpoint_every": max(1, c.bc_steps // 4)}
     jobs = [(m, t, s) for m in METHODS for s in c.train_seeds for t in c.training_terrains]
-    tasks = [_TrainJob(str(pipe.out), pipe._seeds, m, (t,), str(pipe._policy_dir(m, t, s)), s,
-                       bc if m == "bc" else settings, _job_threads(args.workers, len(jobs))) for m, t, s in jobs]
+    tasks = [pipe.train_task(m, t, s, len(jobs)) for m, t, s in jobs]
     if not args.summarize:
         run_tasks(_run_train_job, tasks, args.workers, "IQL and BC per terrain", on_result=print,
                   start_method="forkserver")

@@ -214,12 +214,23 @@ class Pipeline:
         stage = "finetune" if kind.endswith("_finetuned") else "policies"
         return self.out / stage / kind / (terrain or "all") / f"seed{seed}"
 
+    def train_settings(self) -> dict[str, dict]:
+        """The training-loop settings of each policy kind ("iql" also serves the general policy)."""
+        c = self.cfg
+        return {algo: {"steps": n, "log_every": max(1, n // 50), "checkpoint_every": max(1, n // 4)}
+                for algo, n in (("iql", c.iql_steps), ("bc", c.bc_steps))}
+
+    def train_task(self, kind: str, terrain: str | None, seed: int, n_jobs: int) -> _TrainJob:
+        """The job training policy `kind` ("iql", "bc", "general") on `terrain` (None: all training terrains)."""
+        c = self.cfg
+        settings = self.train_settings()["bc" if kind == "bc" else "iql"]
+        return _TrainJob(str(self.out), self._seeds, kind, c.training_terrains if terrain is None else (terrain,),
+                         str(self._policy_dir(kind, terrain, seed)), seed, settings,
+                         _job_threads(self.workers, n_jobs))
+
     def policies(self) -> dict:
         c = self.cfg
-        iql = {"steps": c.iql_steps, "log_every": max(1, c.iql_steps // 50),
-               "checkpoint_every": max(1, c.iql_steps // 4)}
-        bc = {"steps": c.bc_steps, "log_every": max(1, c.bc_steps // 50), "checkpoint_every": max(1, c.bc_steps // 4)}
-        key = {"encoders": self.hashes["encoders"], "iql": iql, "bc": bc, "seeds": c.train_seeds,
+        key = {"encoders": self.hashes["encoders"], **self.train_settings(), "seeds": c.train_seeds,
                "terrains": c.training_terrains}
 
         def run(folder: Path) -> dict:
@@ -228,10 +239,7 @@ class Pipeline:
                 jobs.append(("general", None, seed))
                 jobs += [("iql", t, seed) for t in c.training_terrains]
             jobs += [("bc", t, seed) for seed in c.train_seeds for t in c.training_terrains]
-            tasks = [_TrainJob(str(self.out), self._seeds, kind, c.training_terrains if t is None else (t,),
-                               str(self._policy_dir(kind, t, seed)), seed, bc if kind == "bc" else iql,
-                               _job_threads(self.workers, len(jobs)))
-                     for kind, t, seed in jobs]
+            tasks = [self.train_task(kind, t, seed, len(jobs)) for kind, t, seed in jobs]
             run_tasks(_run_train_job, tasks, self.workers, "policies (BC, IQL, general IQL)",
                       on_result=lambda m: self.log(f"  {m}"), start_method="forkserver")
             return {}

@@ -6,7 +6,10 @@
 * A 2-D PCA (numpy SVD) of z_demo coloured by terrain: one dot per demo encoded alone
   (K = 1) and larger markers for products of K = 10 demos (the test-time setting).
 * A linear probe: multinomial logistic regression (torch) from z_demo (K = 1) to the
-  terrain, fitted on a stratified 70 % and scored on the held-out 30 %.
+  terrain, fitted on a stratified 70 % and scored on the held-out 30 %. Beside it the
+  same probe on each demo's plain statistics (per-channel mean and std of its normalised
+  contexts): what a hand-made summary of the demo already tells about the terrain, the
+  bar z_demo should reach.
 """
 
 from __future__ import annotations
@@ -163,9 +166,13 @@ def encoder_diagnostics(encoders: ContextEncoders, episodes: Sequence[Episode], 
     rng = np.random.default_rng(seed)
     z1, t1, zk, tk = z_demo_table(encoders, episodes, k, draws, rng)
     png = plot_z_demo(z1, t1, zk, tk, out_dir / "z_demo_pca.png", k)
+    pool = DemoPool(episodes, encoders.cfg.demo_sources)
+    stats = np.stack([np.concatenate([c.mean(0), c.std(0)]) for c in
+                      (encoders.context_norm.normalize(ep.observations) for ep in pool.episodes)])
     return {
         "reconstruction": reconstruction_errors(encoders, episodes),
         "linear_probe": linear_probe(z1, t1, seed=seed),
+        "linear_probe_context_stats": linear_probe(stats, t1, seed=seed),
         "z_demo_pca_png": png.name,
         "n_demos": int(len(z1)),
     }

@@ -10,12 +10,22 @@
 
 Decoder (both VAEs, the same form): p(c_t+1 | z, c_t, a_t), an MLP predicting the next
 normalised context from the latent, the current context and the action, Gaussian with
-unit variance, i.e. a squared error summed over the 9 channels and averaged over steps
-(BOReL/VariBAD decode the transition the same way). A one-step prediction makes the
-latent carry what the current context does not show: how this terrain and this bed
-answer an action (resistance, where the rocks are). For the demo VAE the decoded
-trajectory is a demo of the same terrain drawn independently of the encoded ones
-(usually another one), so z_demo must describe the terrain, not one episode.
+unit variance, i.e. a squared error summed over the 9 channels (BOReL/VariBAD decode
+transitions the same way). Predicting transitions makes the latent carry what the current
+context does not show: how this terrain and this bed answer an action (resistance, where
+the rocks are). What each latent must explain is a whole stretch of transitions, not one:
+
+* z_t decodes the next `decode_horizon` transitions c_t -> c_t+1, ..., c_t+H-1 -> c_t+H
+  (teacher-forced with the recorded contexts and actions; VariBAD decodes the whole
+  trajectory from every z_t), their errors summed;
+* z_demo decodes every transition of a demo of the same terrain drawn independently of
+  the encoded ones (usually another one), summed over its steps, so z_demo must describe
+  the terrain, not one episode.
+
+Summing is what the ELBO asks for, and it matters: with one decoded step per z_t and the
+demo's error averaged over its ~100 steps, a latent could win at most one step's error
+for its KL, and at the paper's data scale both collapsed to the prior (stop 15,
+docs/learning.md).
 
 Loss per VAE: reconstruction + beta_KL(step) * KL(q || N(0, I)), beta_KL rising linearly
 from 0 over `kl_warmup_steps` (against posterior collapse) to `kl_weight` (0.1, PEARL's
@@ -55,6 +65,7 @@ class EncoderConfig:
     z_traj_dim: int = 8  # size of z_t
     z_demo_dim: int = 5  # size of z_demo
     decoder_hidden: tuple[int, ...] = (128, 128)  # ReLU MLP of the next-context decoder
+    decode_horizon: int = 10  # z_t decodes this many transitions from step t on (1: only the next)
     kl_weight: float = 0.1  # final weight of KL(q || N(0, I)); reconstruction is summed over channels
     kl_warmup_steps: int = 500  # the KL weight rises linearly from 0 over these steps
     steps: int = 2000  # gradient steps of each VAE
@@ -75,6 +86,7 @@ class EncoderConfig:
             "z_traj_dim": (self.z_traj_dim >= 1, ">= 1"),
             "z_demo_dim": (self.z_demo_dim >= 1, ">= 1"),
             "decoder_hidden": (all(h >= 1 for h in self.decoder_hidden), "layer sizes >= 1"),
+            "decode_horizon": (self.decode_horizon >= 1, ">= 1 (1: z_t decodes only the next transition)"),
             "kl_weight": (self.kl_weight >= 0, ">= 0"),
             "kl_warmup_steps": (self.kl_warmup_steps >= 0, ">= 0"),
             "steps": (self.steps >= 0, ">= 0"),
@@ -228,20 +240,28 @@ def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp(min=1.0)
 
 
-def trajectory_vae_loss(vae: TrajectoryVAE, batch: PaddedEpisodes, kl_weight: float,
+def trajectory_vae_loss(vae: TrajectoryVAE, batch: PaddedEpisodes, kl_weight: float, horizon: int = 1,
                         generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
-    """Per step t < T: ||c_t+1 - dec(z_t, c_t, a_t)||^2 + kl_weight * KL(q(z_t | c_0:t) || N(0, I)),
-    z_t ~ q by reparameterisation; averaged over the valid steps of the batch."""
+    """Per step t < T: sum_{h < horizon, t+h < T} ||c_t+h+1 - dec(z_t, c_t+h, a_t+h)||^2
+    + kl_weight * KL(q(z_t | c_0:t) || N(0, I)), z_t ~ q by reparameterisation; averaged
+    over the valid steps t of the batch. `recon` is that sum, `recon_next` its h = 0 term."""
     mu, logvar, _ = vae.posterior(batch.contexts)
     mu, logvar = mu[:, :-1], logvar[:, :-1]  # the posterior after the last context decodes nothing
     eps = torch.randn(mu.shape, generator=generator)
     z = mu + eps * torch.exp(0.5 * logvar)
-    pred = vae.decode(z, batch.contexts[:, :-1], batch.actions)
     mask = batch.step_mask()
-    recon = _masked_mean((pred - batch.contexts[:, 1:]).square().sum(-1), mask)
+    steps = mask.shape[1]
+    err, recon_next = torch.zeros_like(mask), torch.zeros(())
+    for h in range(min(horizon, steps)):
+        pred = vae.decode(z[:, : steps - h], batch.contexts[:, h:-1], batch.actions[:, h:])
+        e = (pred - batch.contexts[:, h + 1:]).square().sum(-1) * mask[:, h:]  # 0 once t + h >= T
+        err[:, : steps - h] += e
+        if h == 0:
+            recon_next = _masked_mean(e, mask)
+    recon = _masked_mean(err, mask)
     kl = _masked_mean(gaussian_kl(mu, logvar), mask)
     loss = recon + kl_weight * kl
-    return loss, {"loss": loss, "recon": recon, "kl": kl}
+    return loss, {"loss": loss, "recon": recon, "recon_next": recon_next, "kl": kl}
 
 
 @dataclass
@@ -292,7 +312,8 @@ class DemoPool:
 def demo_vae_loss(vae: DemoVAE, demos: PaddedEpisodes, sets: ContextSets, kl_weight: float,
                   generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
     """Per context set: z ~ prod_k q(z | demo_k); the target demo's transitions decoded from z:
-    mean over its steps of ||c_t+1 - dec(z, c_t, a_t)||^2, + kl_weight * KL(prod || N(0, I))."""
+    sum over its steps of ||c_t+1 - dec(z, c_t, a_t)||^2, + kl_weight * KL(prod || N(0, I));
+    averaged over the sets. `recon_per_step` is the error per decoded step."""
     used = torch.unique(sets.members[sets.mask > 0])
     where = torch.zeros(len(demos.lengths), dtype=torch.long)
     where[used] = torch.arange(len(used))
@@ -305,10 +326,10 @@ def demo_vae_loss(vae: DemoVAE, demos: PaddedEpisodes, sets: ContextSets, kl_wei
     pred = vae.decode(z.unsqueeze(1).expand(-1, steps, -1), target.contexts[:, :-1], target.actions)
     err = (pred - target.contexts[:, 1:]).square().sum(-1)
     mask = target.step_mask()
-    recon = ((err * mask).sum(1) / mask.sum(1)).mean()
+    recon = (err * mask).sum(1).mean()
     kl = gaussian_kl(mu, logvar).mean()
     loss = recon + kl_weight * kl
-    return loss, {"loss": loss, "recon": recon, "kl": kl}
+    return loss, {"loss": loss, "recon": recon, "recon_per_step": (err * mask).sum() / mask.sum(), "kl": kl}
 
 
 class ContextEncoders(nn.Module):

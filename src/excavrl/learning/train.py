@@ -221,7 +221,7 @@ def train_encoders(episodes: Sequence[Episode], out_dir: str | Path, cfg: Encode
         step_fn.k += 1
         kl_w = cfg.kl_weight_at(step)
         idx = torch.from_numpy(rng.integers(len(episodes), size=cfg.batch_size))
-        loss_t, info_t = trajectory_vae_loss(enc.traj, every.select(idx), kl_w, gen)
+        loss_t, info_t = trajectory_vae_loss(enc.traj, every.select(idx), kl_w, cfg.decode_horizon, gen)
         sets = pool.sample_sets(cfg.batch_size, cfg.max_demos, rng)
         loss_d, info_d = demo_vae_loss(enc.demo, demos, sets, kl_w, gen)
         for name, loss, module in (("traj", loss_t, enc.traj), ("demo", loss_d, enc.demo)):
