@@ -130,7 +130,10 @@ def test_train_encoders_learns_and_writes_its_files(tmp_path, episodes):
     assert not any(p.requires_grad for p in enc.parameters())
     diag = json.loads((tmp_path / "diagnostics.json").read_text())
     assert set(diag["reconstruction"]) == {"trajectory_mse", "trajectory_mse_z0", "demo_mse", "demo_mse_z0"}
-    assert diag["linear_probe"]["n_test"] > 0
+    rec = diag["reconstruction"]  # the latents carry something: decoding from them beats z = 0
+    assert rec["trajectory_mse"] < 0.95 * rec["trajectory_mse_z0"] and rec["demo_mse"] < 0.95 * rec["demo_mse_z0"]
+    assert diag["linear_probe"]["n_test"] > 0 and diag["linear_probe_context_stats"]["n_test"] > 0
+    assert diag["linear_probe_products"]["k"] == 4 and diag["linear_probe_products"]["n_test"] == 2 * 40
     from excavrl.learning.train import load_encoders
 
     again = load_encoders(tmp_path)

@@ -9,7 +9,8 @@
   terrain, fitted on a stratified 70 % and scored on the held-out 30 %. Beside it the
   same probe on each demo's plain statistics (per-channel mean and std of its normalised
   contexts): what a hand-made summary of the demo already tells about the terrain, the
-  bar z_demo should reach.
+  bar z_demo should reach. And the probe on products of K = 10 demos (what the policy
+  sees at test time), trained and scored on products from disjoint demos.
 """
 
 from __future__ import annotations
@@ -73,13 +74,17 @@ def stratified_split(labels: np.ndarray, test_frac: float, rng: np.random.Genera
 
 
 def linear_probe(z: np.ndarray, labels: np.ndarray, seed: int = 0, test_frac: float = 0.3,
-                 steps: int = 500, weight_decay: float = 1e-3) -> dict | None:
-    """Held-out accuracy of a multinomial logistic regression z -> label (None for < 2 classes)."""
+                 steps: int = 500, weight_decay: float = 1e-3,
+                 split: tuple[np.ndarray, np.ndarray] | None = None) -> dict | None:
+    """Held-out accuracy of a multinomial logistic regression z -> label (None for < 2 classes).
+
+    `split` (train, test row indices) replaces the stratified random split.
+    """
     classes = np.unique(labels)
     if len(classes) < 2:
         return None
     y = np.searchsorted(classes, labels)
-    train, test = stratified_split(y, test_frac, np.random.default_rng(seed))
+    train, test = split if split is not None else stratified_split(y, test_frac, np.random.default_rng(seed))
     if len(test) == 0:
         return None
     mean, std = z[train].mean(0), z[train].std(0) + 1e-8
@@ -128,6 +133,36 @@ def z_demo_table(encoders: ContextEncoders, episodes: Sequence[Episode], k: int,
     return mu.numpy(), single_t, np.array(prods), np.array(prod_t)
 
 
+def product_probe(encoders: ContextEncoders, episodes: Sequence[Episode], k: int, draws: int = 40,
+                  seed: int = 0, test_frac: float = 0.3) -> dict | None:
+    """The linear probe on z_demo as the policy sees it at test time: products of `k` demos.
+
+    The demos are split 70/30 per terrain first; training products are drawn from the
+    first part only and test products from the held-out part only (`draws` of each per
+    terrain, fewer demos when a part holds fewer than k), so no demo is in both.
+    """
+    pool = DemoPool(episodes, encoders.cfg.demo_sources)
+    labels = np.array([ep.terrain for ep in pool.episodes])
+    if len(np.unique(labels)) < 2:
+        return None
+    rng = np.random.default_rng(seed)
+    train_demos, test_demos = stratified_split(np.searchsorted(np.unique(labels), labels), test_frac, rng)
+    mu, logvar = encoders.demo_posteriors(pool.episodes)
+    z, t, part = [], [], []
+    for name, idx in (("train", train_demos), ("test", test_demos)):
+        for terrain in np.unique(labels):
+            own = idx[labels[idx] == terrain]
+            for _ in range(draws if len(own) else 0):
+                pick = torch.from_numpy(rng.choice(own, size=min(k, len(own)), replace=False))
+                z.append(product_of_gaussians(mu[pick], logvar[pick])[0].numpy())
+                t.append(terrain)
+                part.append(name)
+    part = np.array(part)
+    out = linear_probe(np.array(z), np.array(t), seed=seed,
+                       split=(np.flatnonzero(part == "train"), np.flatnonzero(part == "test")))
+    return None if out is None else {**out, "k": k}
+
+
 def plot_z_demo(z_single: np.ndarray, t_single: np.ndarray, z_prod: np.ndarray, t_prod: np.ndarray,
                 path: str | Path, k: int) -> Path:
     import matplotlib
@@ -173,6 +208,7 @@ def encoder_diagnostics(encoders: ContextEncoders, episodes: Sequence[Episode], 
         "reconstruction": reconstruction_errors(encoders, episodes),
         "linear_probe": linear_probe(z1, t1, seed=seed),
         "linear_probe_context_stats": linear_probe(stats, t1, seed=seed),
+        "linear_probe_products": product_probe(encoders, episodes, k, seed=seed),
         "z_demo_pca_png": png.name,
         "n_demos": int(len(z1)),
     }
