@@ -89,10 +89,13 @@ def test_replaying_extracted_actions_follows_the_recorded_path_on_sand():
         ep = record_episode(env, SimulatedOperator(), seed=seed, source="teleop")
         assert ep.meta["actions"].startswith("extracted")
         errors.append(replay_error(env, ep))
-    # Measured (excavrl data check-extraction, 30 sand episodes, docs/data.md): these three
-    # reach 15.0 mm with operator v3 (11.4 with v2). A replay that lags at every sweep turn
+    # Measured (excavrl data check-extraction, 30 sand episodes, docs/data.md): per-episode
+    # max error median 10.3 mm, 95th percentile 21.5 mm. Contact on sand amplifies float
+    # differences between CPUs: these three reached 15.0 mm at most on one machine and
+    # 4.7 / 21.0 / 8.5 mm on another (2026-12-16). A replay that lags at every sweep turn
     # (the bug before the turning-point overshoot) was 13-45 mm off in every episode.
-    assert max(e["max_position_m"] for e in errors) < 0.020
+    worst = sorted(e["max_position_m"] for e in errors)
+    assert worst[1] < 0.012 and worst[2] < 0.025
     # The comparison covers most of each episode (a replay that creeps deeper near a
     # stall may reach the target sooner: seed 102 after 47 of 69 recorded steps).
     assert all(e["common_steps"] >= min(e["recorded_steps"] + 1, 40) for e in errors)
