@@ -29,7 +29,7 @@ import numpy as np
 
 from excavrl.experiments.evaluate import _trial_key, checkpoint_spec, eval_seeds, evaluate_cells
 from excavrl.experiments.reproduce import Pipeline, _run_train_job, preset
-from excavrl.experiments.stats import cell_stats
+from excavrl.experiments.stats import bootstrap_ci, cell_stats
 from excavrl.runtime.parallel import run_tasks
 from excavrl.runtime.provenance import versions, write_json_atomic
 
@@ -108,6 +108,26 @@ def main() -> None:
             lines.append(f"| {t} | {m} | {st['n']} | {f['return_mean']} ± {f['return_std']} | {f['return_iqm']} | "
                          f"{f['success_rate']} | {st['n_jammed']} | {f['duration_mean_s']} | "
                          f"{f['contact_force_mean_N']} | {f['max_contact_force_max_N']} |")
+    lines += ["", "Paired by evaluation seed (the mean over training seeds on each seed, IQL minus BC; "
+              "bootstrap over the evaluation seeds):", "",
+              "| terrain | seeds | IQL - BC return: mean [95% CI] | median | IQL better on |",
+              "|---|---:|---:|---:|---:|"]
+    summary["paired_iql_minus_bc"] = {}
+    for t in c.training_terrains:
+        per_seed = {m: {} for m in METHODS}
+        for m in METHODS:
+            for tr in table[t][m]:
+                per_seed[m].setdefault(tr["seed"], []).append(tr["return"])
+        seeds = sorted(set(per_seed["iql"]) & set(per_seed["bc"]))
+        d = np.array([np.mean(per_seed["iql"][s]) - np.mean(per_seed["bc"][s]) for s in seeds])
+        if not len(d):
+            continue
+        low, high, _ = bootstrap_ci(d)
+        summary["paired_iql_minus_bc"][t] = {"seeds": seeds, "diff": d.tolist(), "mean": float(d.mean()),
+                                            "ci_low": low, "ci_high": high, "median": float(np.median(d)),
+                                            "iql_better": int((d > 0).sum())}
+        lines.append(f"| {t} | {len(d)} | {d.mean():+.1f} [{low:+.1f}, {high:+.1f}] | {np.median(d):+.1f} | "
+                     f"{int((d > 0).sum())} of {len(d)} |")
     write_json_atomic(out / "summary.json", summary)
     (out / "table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
