@@ -113,15 +113,17 @@ def linear_probe(z: np.ndarray, labels: np.ndarray, seed: int = 0, test_frac: fl
 
 @torch.no_grad()
 def z_demo_table(encoders: ContextEncoders, episodes: Sequence[Episode], k: int, draws: int,
-                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                 rng: np.random.Generator, posteriors: tuple[torch.Tensor, torch.Tensor] | None = None,
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """z_demo of every demo alone (K = 1) and of `draws` products of `k` demos per terrain.
 
     Returns (z_single (N, z), terrain of each, z_product (M, z), terrain of each).
+    `posteriors`: the pool's (mu, logvar) when the caller has encoded them already.
     """
     pool = DemoPool(episodes, encoders.cfg.demo_sources)
     if not pool.episodes:
         raise ValueError(f"No demonstrations (sources {pool.sources}) among the episodes.")
-    mu, logvar = encoders.demo_posteriors(pool.episodes)
+    mu, logvar = posteriors if posteriors is not None else encoders.demo_posteriors(pool.episodes)
     single_t = np.array([ep.terrain for ep in pool.episodes])
     prods, prod_t = [], []
     for terrain in sorted(pool.by_terrain):
@@ -133,21 +135,20 @@ def z_demo_table(encoders: ContextEncoders, episodes: Sequence[Episode], k: int,
     return mu.numpy(), single_t, np.array(prods), np.array(prod_t)
 
 
-def product_probe(encoders: ContextEncoders, episodes: Sequence[Episode], k: int, draws: int = 40,
+def product_probe(mu: torch.Tensor, logvar: torch.Tensor, labels: np.ndarray, k: int, draws: int = 40,
                   seed: int = 0, test_frac: float = 0.3) -> dict | None:
     """The linear probe on z_demo as the policy sees it at test time: products of `k` demos.
 
-    The demos are split 70/30 per terrain first; training products are drawn from the
-    first part only and test products from the held-out part only (`draws` of each per
-    terrain, fewer demos when a part holds fewer than k), so no demo is in both.
+    mu, logvar (N, z): q_phi2 of each demo alone; labels (N,): their terrains. The demos
+    are split 70/30 per terrain first; training products are drawn from the first part
+    only and test products from the held-out part only (`draws` of each per terrain,
+    fewer demos when a part holds fewer than k), so no demo is in both.
     """
-    pool = DemoPool(episodes, encoders.cfg.demo_sources)
-    labels = np.array([ep.terrain for ep in pool.episodes])
+    labels = np.asarray(labels)
     if len(np.unique(labels)) < 2:
         return None
     rng = np.random.default_rng(seed)
     train_demos, test_demos = stratified_split(np.searchsorted(np.unique(labels), labels), test_frac, rng)
-    mu, logvar = encoders.demo_posteriors(pool.episodes)
     z, t, part = [], [], []
     for name, idx in (("train", train_demos), ("test", test_demos)):
         for terrain in np.unique(labels):
@@ -199,16 +200,17 @@ def encoder_diagnostics(encoders: ContextEncoders, episodes: Sequence[Episode], 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
-    z1, t1, zk, tk = z_demo_table(encoders, episodes, k, draws, rng)
-    png = plot_z_demo(z1, t1, zk, tk, out_dir / "z_demo_pca.png", k)
     pool = DemoPool(episodes, encoders.cfg.demo_sources)
+    posteriors = encoders.demo_posteriors(pool.episodes) if pool.episodes else None  # encoded once, used twice
+    z1, t1, zk, tk = z_demo_table(encoders, episodes, k, draws, rng, posteriors)
+    png = plot_z_demo(z1, t1, zk, tk, out_dir / "z_demo_pca.png", k)
     stats = np.stack([np.concatenate([c.mean(0), c.std(0)]) for c in
                       (encoders.context_norm.normalize(ep.observations) for ep in pool.episodes)])
     return {
         "reconstruction": reconstruction_errors(encoders, episodes),
         "linear_probe": linear_probe(z1, t1, seed=seed),
         "linear_probe_context_stats": linear_probe(stats, t1, seed=seed),
-        "linear_probe_products": product_probe(encoders, episodes, k, seed=seed),
+        "linear_probe_products": product_probe(*posteriors, t1, k, seed=seed),
         "z_demo_pca_png": png.name,
         "n_demos": int(len(z1)),
     }
