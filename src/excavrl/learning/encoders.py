@@ -65,7 +65,7 @@ class EncoderConfig:
     z_traj_dim: int = 8  # size of z_t
     z_demo_dim: int = 5  # size of z_demo
     decoder_hidden: tuple[int, ...] = (128, 128)  # ReLU MLP of the next-context decoder
-    decode_horizon: int = 10  # z_t decodes this many transitions from step t on (1: only the next)
+    decode_horizon: int = 10  # transitions z_t decodes from step t on: 1 s at 10 Hz (1: the next only; collapses)
     kl_weight: float = 0.1  # final weight of KL(q || N(0, I)); reconstruction is summed over channels
     kl_warmup_steps: int = 500  # the KL weight rises linearly from 0 over these steps
     steps: int = 2000  # gradient steps of each VAE
