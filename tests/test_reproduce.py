@@ -119,6 +119,31 @@ def test_evaluate_cells_with_a_log_runs_only_the_trials_it_lacks(monkeypatch, tm
     assert ran == [7, 8, 9, 7]
 
 
+def test_another_held_out_terrain_reruns_finetuning_but_not_the_encoders_or_policies(tmp_path, monkeypatch):
+    import dataclasses
+
+    import excavrl.data.collect as collect
+    import excavrl.learning as learning
+    from excavrl.experiments import reproduce
+
+    # The stages' work stubbed out: only which stages run is under test.
+    monkeypatch.setattr(collect, "collect", lambda reqs, folder, workers: {})
+    monkeypatch.setattr(collect, "remove_stale", lambda reqs, folder: [])
+    monkeypatch.setattr(learning, "train_encoders", lambda *a, **k: None)
+    monkeypatch.setattr(reproduce, "run_tasks", lambda *a, **k: [])
+
+    def skipped(held_out):
+        log = []
+        pipe = Pipeline(dataclasses.replace(PRESETS["tiny"], held_out_terrains=held_out), tmp_path, workers=1,
+                        log=log.append)
+        pipe.data(), pipe.encoders(), pipe.policies(), pipe.finetune()
+        return {m.split(":")[0].removeprefix("stage ") for m in log if "up to date" in m}
+
+    assert skipped(("wood_blocks",)) == set()
+    assert skipped(("wood_blocks",)) == {"data", "encoders", "policies", "finetune"}
+    assert skipped(("wood_blocks", "red_mulch")) == {"encoders", "policies"}  # its demos: new z_demo, fine-tuning
+
+
 def test_a_finished_finetuning_job_is_kept_and_a_changed_one_runs_again(tmp_path):
     from excavrl.experiments.reproduce import _finetune_record, _FinetuneJob, _run_finetune_job
     from excavrl.runtime.provenance import write_json_atomic

@@ -45,6 +45,42 @@ def demo_stats(episodes) -> dict:
     return cell_stats(trials)
 
 
+TABLE_HEADER = ("| terrain | method | n | return mean ± std | return IQM | success | jams | duration (s) | "
+                "mean force (N) | max force (N) |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+
+
+def table_row(terrain: str, method: str, st: dict) -> str:
+    """One row of TABLE_HEADER's table from `cell_stats` (or `demo_stats`)."""
+    f = {k: "-" if v is None else f"{v:.{2 if k in ('duration_mean_s', 'success_rate') else 1}f}"
+         for k, v in st.items() if isinstance(v, float | None)}
+    return (f"| {terrain} | {method} | {st['n']} | {f['return_mean']} ± {f['return_std']} | {f['return_iqm']} | "
+            f"{f['success_rate']} | {st['n_jammed']} | {f['duration_mean_s']} | {f['contact_force_mean_N']} | "
+            f"{f['max_contact_force_max_N']} |")
+
+
+def paired_difference(a: list[dict], b: list[dict], a_name: str) -> dict | None:
+    """Method a minus method b, paired by evaluation seed: on each seed both have trials on,
+    the mean return over a's training seeds minus b's; a bootstrap CI over those seeds.
+    `<a_name>_better` counts the seeds where a did better."""
+    per_seed = ({}, {})
+    for trials, acc in zip((a, b), per_seed, strict=True):
+        for tr in trials:
+            acc.setdefault(tr["seed"], []).append(tr["return"])
+    seeds = sorted(set(per_seed[0]) & set(per_seed[1]))
+    if not seeds:
+        return None
+    d = np.array([np.mean(per_seed[0][s]) - np.mean(per_seed[1][s]) for s in seeds])
+    low, high, _ = bootstrap_ci(d)
+    return {"seeds": seeds, "diff": d.tolist(), "mean": float(d.mean()), "ci_low": low, "ci_high": high,
+            "median": float(np.median(d)), f"{a_name}_better": int((d > 0).sum())}
+
+
+def paired_row(terrain: str, p: dict, a_name: str) -> str:
+    n = len(p["diff"])
+    return (f"| {terrain} | {n} | {p['mean']:+.1f} [{p['ci_low']:+.1f}, {p['ci_high']:+.1f}] | {p['median']:+.1f} | "
+            f"{p[f'{a_name}_better']} of {n} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run")
@@ -95,39 +131,24 @@ def main() -> None:
     write_json_atomic(out / "cells.json", table)
     summary = {"config": c.to_dict(), "versions": versions(), "trials_per_cell_and_seed_asked": args.trials,
                "cells": {}}
-    lines = ["| terrain | method | n | return mean ± std | return IQM | success | jams | duration (s) | "
-             "mean force (N) | max force (N) |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = list(TABLE_HEADER)
     for t in c.training_terrains:
         rows = {m: cell_stats(table[t][m]) for m in METHODS}
         for src in ("scripted", "teleop"):
             rows[f"demos_{src} (dataset)"] = demo_stats(pipe.episodes(t, src))
         summary["cells"][t] = rows
-        for m, st in rows.items():
-            f = {k: "-" if v is None else f"{v:.{2 if k in ('duration_mean_s', 'success_rate') else 1}f}"
-                 for k, v in st.items() if isinstance(v, float | None)}
-            lines.append(f"| {t} | {m} | {st['n']} | {f['return_mean']} ± {f['return_std']} | {f['return_iqm']} | "
-                         f"{f['success_rate']} | {st['n_jammed']} | {f['duration_mean_s']} | "
-                         f"{f['contact_force_mean_N']} | {f['max_contact_force_max_N']} |")
+        lines += [table_row(t, m, st) for m, st in rows.items()]
     lines += ["", "Paired by evaluation seed (the mean over training seeds on each seed, IQL minus BC; "
               "bootstrap over the evaluation seeds):", "",
               "| terrain | seeds | IQL - BC return: mean [95% CI] | median | IQL better on |",
               "|---|---:|---:|---:|---:|"]
     summary["paired_iql_minus_bc"] = {}
     for t in c.training_terrains:
-        per_seed = {m: {} for m in METHODS}
-        for m in METHODS:
-            for tr in table[t][m]:
-                per_seed[m].setdefault(tr["seed"], []).append(tr["return"])
-        seeds = sorted(set(per_seed["iql"]) & set(per_seed["bc"]))
-        d = np.array([np.mean(per_seed["iql"][s]) - np.mean(per_seed["bc"][s]) for s in seeds])
-        if not len(d):
+        p = paired_difference(table[t]["iql"], table[t]["bc"], "iql")
+        if p is None:
             continue
-        low, high, _ = bootstrap_ci(d)
-        summary["paired_iql_minus_bc"][t] = {"seeds": seeds, "diff": d.tolist(), "mean": float(d.mean()),
-                                            "ci_low": low, "ci_high": high, "median": float(np.median(d)),
-                                            "iql_better": int((d > 0).sum())}
-        lines.append(f"| {t} | {len(d)} | {d.mean():+.1f} [{low:+.1f}, {high:+.1f}] | {np.median(d):+.1f} | "
-                     f"{int((d > 0).sum())} of {len(d)} |")
+        summary["paired_iql_minus_bc"][t] = p
+        lines.append(paired_row(t, p, "iql"))
     write_json_atomic(out / "summary.json", summary)
     (out / "table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

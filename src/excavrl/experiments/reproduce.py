@@ -3,7 +3,8 @@
 Stages, in order (each writes under `<out>/<stage>/`):
     data        demonstrations per training terrain (scripted + simulated teleop) and
                 `demo_k` fresh scripted episodes per held-out terrain (its z_demo)
-    encoders    the two LSTM VAEs on the training terrains' episodes, then frozen
+    encoders    the two LSTM VAEs on the training terrains' episodes, then frozen (keyed by
+                those episodes only: another held-out terrain does not retrain them)
     policies    BC and IQL per training terrain, and the general IQL policy on all of
                 them, for every training seed
     finetune    online IQL from each per-terrain policy (on its terrain) and from the
@@ -177,9 +178,15 @@ class Pipeline:
         reqs += [CollectionRequest(t, "teleop", c.teleop_episodes, c.data_seed)
                  for t in c.training_terrains if c.teleop_episodes]
         reqs += [CollectionRequest(t, "scripted", c.demo_k, c.data_seed) for t in c.held_out_terrains]
-        key = {"requests": [dataclasses.asdict(r) for r in reqs], "sim": _sim_key(c),
-               "demonstrators": _demonstrator_versions()}
+        key = {"requests": [dataclasses.asdict(r) for r in reqs],
+               "sim": _sim_key(c.training_terrains + c.held_out_terrains), "demonstrators": _demonstrator_versions()}
         self._seeds = {(r.terrain, r.source): set(r.seeds()) for r in reqs}
+        # What the encoders and the offline policies learn from: the training terrains'
+        # episodes only. Another held-out terrain re-runs fine-tuning and evaluation, not them.
+        self.hashes["training_data"] = _hash({"requests": [dataclasses.asdict(r) for r in reqs
+                                                           if r.terrain in c.training_terrains],
+                                              "sim": _sim_key(c.training_terrains),
+                                              "demonstrators": key["demonstrators"]})
         # More or fewer episodes keep the ones collected (episodes are selected by seed);
         # another demonstrator version or other physics re-collects only the (terrain,
         # source) pairs it concerns; other seeds clear the folder.
@@ -201,7 +208,7 @@ class Pipeline:
         c = self.cfg
         cfg = EncoderConfig(steps=c.encoder_steps, max_demos=c.demo_k, kl_warmup_steps=max(1, c.encoder_steps // 4),
                             checkpoint_every=0, log_every=max(1, c.encoder_steps // 20))
-        key = {"data": self.hashes["data"], "encoder": dataclasses.asdict(cfg)}
+        key = {"training_data": self.hashes["training_data"], "encoder": dataclasses.asdict(cfg)}
 
         def run(folder: Path) -> dict:
             eps = [ep for t in c.training_terrains for ep in self.episodes(t)]
@@ -228,6 +235,14 @@ class Pipeline:
                          str(self._policy_dir(kind, terrain, seed)), seed, settings,
                          _job_threads(self.workers, n_jobs))
 
+    def finetune_task(self, kind: str, terrain: str, seed: int, n_jobs: int) -> _FinetuneJob:
+        """The job fine-tuning policy `kind` ("iql": terrain's own, "general") online on `terrain`."""
+        c = self.cfg
+        source = self._policy_dir(kind, None if kind == "general" else terrain, seed)
+        return _FinetuneJob(str(self.out), self._seeds, kind, str(source), terrain, c.training_terrains,
+                            terrain in c.held_out_terrains, str(self._policy_dir(f"{kind}_finetuned", terrain, seed)),
+                            seed, c.finetune_rounds, _job_threads(self.workers, n_jobs))
+
     def policies(self) -> dict:
         c = self.cfg
         key = {"encoders": self.hashes["encoders"], **self.train_settings(), "seeds": c.train_seeds,
@@ -248,19 +263,16 @@ class Pipeline:
 
     def finetune(self) -> dict:
         c = self.cfg
-        key = {"policies": self.hashes["policies"], "rounds": c.finetune_rounds}
+        # The held-out terrains' demos too (policies depend on the training data only).
+        key = {"policies": self.hashes["policies"], "data": self.hashes["data"], "rounds": c.finetune_rounds}
 
         def run(folder: Path) -> dict:
             jobs = []  # held-out terrains first: their episodes are the slowest to simulate
             for seed in c.train_seeds:
-                jobs += [("general", None, t, seed) for t in c.held_out_terrains]
-                jobs += [("general", None, t, seed) for t in c.training_terrains]
-                jobs += [("iql", t, t, seed) for t in c.training_terrains]
-            tasks = [_FinetuneJob(str(self.out), self._seeds, kind, str(self._policy_dir(kind, src, seed)), terrain,
-                                  c.training_terrains, terrain in c.held_out_terrains,
-                                  str(self._policy_dir(f"{kind}_finetuned", terrain, seed)), seed, c.finetune_rounds,
-                                  _job_threads(self.workers, len(jobs)))
-                     for kind, src, terrain, seed in jobs]
+                jobs += [("general", t, seed) for t in c.held_out_terrains]
+                jobs += [("general", t, seed) for t in c.training_terrains]
+                jobs += [("iql", t, seed) for t in c.training_terrains]
+            tasks = [self.finetune_task(kind, terrain, seed, len(jobs)) for kind, terrain, seed in jobs]
             run_tasks(_run_finetune_job, tasks, self.workers, "fine-tuning (online IQL)",
                       on_result=lambda m: self.log(f"  {m}"), start_method="forkserver")
             return {}
@@ -529,10 +541,10 @@ def _online_collector(terrain: str, seed: int):
     return collect
 
 
-def _sim_key(c: ReproduceConfig) -> dict:
+def _sim_key(terrains: tuple[str, ...]) -> dict:
     from ..envs.config import physics_payload
 
-    return {t: physics_payload(t) for t in c.training_terrains + c.held_out_terrains}
+    return {t: physics_payload(t) for t in terrains}
 
 
 def _demonstrator_versions() -> dict:
