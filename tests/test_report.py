@@ -123,7 +123,8 @@ def with_inputs(results: dict, out_dir) -> dict:
     z_terrains = [t for t in TRAINING for _ in range(4)]
     centres = {t: rng.normal(size=5) * 3 for t in TRAINING}
     results["z_demo"] = {"points": [list(centres[t] + 0.3 * rng.normal(size=5)) for t in z_terrains],
-                         "terrains": z_terrains, "probe_accuracy": 0.95}
+                         "terrains": z_terrains, "probe_accuracy": 0.95, "products_probe_accuracy": 0.99,
+                         "products_k": 10}
     (out_dir / "film").mkdir()
     results["filmstrips"] = {}
     for t in ("sand", "marble_chips"):
@@ -440,6 +441,9 @@ def test_malformed_values_are_named():
         (lambda r: r["cells"]["sand"].__setitem__("ppo", r["cells"]["sand"]["iql"]), "'cells.sand.ppo': method"),
         (lambda r: r.__setitem__("z_demo", {"points": [[1.0, 2.0], [1.0]], "terrains": ["sand", "sand"],
                                             "probe_accuracy": None}), "'z_demo.points[1]' has 1 numbers"),
+        (lambda r: r.__setitem__("z_demo", {"points": [[1.0], [2.0]], "terrains": ["sand", "sand"],
+                                            "probe_accuracy": None, "products_probe_accuracy": "high"}),
+         "'z_demo.products_probe_accuracy' must be number|null"),
     ]
     for mutate, message in cases:
         results = copy.deepcopy(good)

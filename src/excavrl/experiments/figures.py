@@ -275,9 +275,12 @@ def z_demo_projection(results: dict, path: str | Path) -> Path:
         idx = [i for i, tt in enumerate(z["terrains"]) if tt == t]
         ax.scatter(proj[idx, 0], proj[idx, 1], s=28, color=terrain_colour(t), label=terrain_label(t),
                    edgecolor="black", linewidth=0.4)
-    acc = z.get("probe_accuracy")
+    acc, products, k = z.get("probe_accuracy"), z.get("products_probe_accuracy"), z.get("products_k")
+    probe = "not measured" if acc is None else f"{acc:.2f} from one demo"
+    if products is not None:
+        probe += f", {products:.2f} from products of K = {k} (as the policy sees it)"
     ax.set_title(f"z_demo of {len(proj)} demonstration subsets, first two principal components\n"
-                 "terrain probe accuracy: " + ("not measured" if acc is None else f"{acc:.2f}"), fontsize=9)
+                 f"terrain probe accuracy: {probe}", fontsize=9)
     ax.set_xlabel(f"PC1 ({frac[0]:.0%} of variance, dimensionless)")
     ax.set_ylabel(f"PC2 ({frac[1]:.0%} of variance, dimensionless)")
     ax.grid(alpha=0.3)

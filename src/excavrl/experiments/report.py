@@ -23,7 +23,9 @@ required, extra keys allowed and ignored):
                                               # with a 'step' column and loss columns (q_loss, v_loss, ...)
       "z_demo": {"points": [[float, ...], ...],   # one z_demo per demo subset, all of one length (5 in
                  "terrains": [str, ...],          # the paper's config); the terrain of each point
-                 "probe_accuracy": float|null} | null,   # terrain classification accuracy from z_demo
+                 "probe_accuracy": float|null,    # terrain classification accuracy from z_demo of one demo
+                 "products_probe_accuracy": float|null,  # optional: from products of products_k demos
+                 "products_k": int|null} | null,         # (what the policy sees)
       "filmstrips": {terrain: {method: path}},    # PNGs relative to out_dir (vertical_downward, iql)
       "wall_time_s": {stage: float},
       "peak_rss_MB": float|null
@@ -174,6 +176,9 @@ def validate_results(results: object, source: str = RESULTS_FILE) -> dict:
         if len(zt) != len(points):
             c.fail(f"'z_demo.terrains' has {len(zt)} names for {len(points)} points: one per point is needed")
         c.get(z, "probe_accuracy", "z_demo", "number|null")
+        for key in ("products_probe_accuracy", "products_k"):  # optional: results of earlier runs lack them
+            if key in z:
+                c.get(z, key, "z_demo", "number|null")
     for terrain, by_method in c.get(results, "filmstrips", "", "dict").items():
         if not isinstance(by_method, dict):
             c.fail(f"'filmstrips.{terrain}' must be dict (method -> path), got {type(by_method).__name__}")

@@ -294,7 +294,8 @@ class Pipeline:
         return [float(v) for v in enc.z_demo(demos)]
 
     def _z_demo_points(self):
-        """z_demo of every scripted demo (K = 1), held-out terrains included, and the probe accuracy."""
+        """z_demo of every scripted demo (K = 1), held-out terrains included, and the probes' accuracies
+        (one demo; products of K, as the policy sees z_demo)."""
         from ..learning.diagnostics import z_demo_table
 
         enc = self._encoders()
@@ -303,7 +304,8 @@ class Pipeline:
         z1, t1, _, _ = z_demo_table(enc, demos, c.demo_k, 1, np.random.default_rng(0))
         diag = json.loads((self.out / "encoders" / "diagnostics.json").read_text())
         probe = (diag.get("linear_probe") or {}).get("test_accuracy")
-        return np.asarray(z1).tolist(), [str(t) for t in t1], probe
+        products = diag.get("linear_probe_products") or {}
+        return np.asarray(z1).tolist(), [str(t) for t in t1], probe, products.get("test_accuracy"), products.get("k")
 
     def evaluate(self) -> dict:
         from .evaluate import checkpoint_spec, eval_seeds, evaluate_cells
@@ -382,14 +384,15 @@ class Pipeline:
         for stage in ("encoders", "policies", "finetune"):
             for csv in sorted((self.out / stage).rglob("curves.csv")):
                 curves[str(csv.parent.relative_to(self.out))] = str(csv.relative_to(self.out))
-        z_points, z_terrains, probe = self._z_demo_points()
+        z_points, z_terrains, probe, products_probe, products_k = self._z_demo_points()
         results = {
             "preset": c.preset, "config": c.to_dict(), "versions": versions(),
             "terrains": {"training": list(c.training_terrains), "held_out": list(c.held_out_terrains)},
             "methods": list(METHODS),
             "cells": {t: {m: {"n": len(tr), "trials": tr} for m, tr in row.items()} for t, row in cells.items()},
             "training_curves": curves,
-            "z_demo": {"points": z_points, "terrains": z_terrains, "probe_accuracy": probe} if z_points else None,
+            "z_demo": {"points": z_points, "terrains": z_terrains, "probe_accuracy": probe,
+                       "products_probe_accuracy": products_probe, "products_k": products_k} if z_points else None,
             "filmstrips": films.get("filmstrips", {}),
             "wall_time_s": dict(self.wall),
             "cpu_share_by_stage": dict(self.cpu_share),
