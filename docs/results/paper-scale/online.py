@@ -13,11 +13,12 @@ short still has its early claims complete:
     1. general IQL trained; evaluated on the held-out terrain (all trials)
     2. per-terrain IQL fine-tuned; iql_finetuned 3 trials per seed; general on the
        training terrains 3 trials per seed
-    3. iql_finetuned and general on the training terrains, all trials
+    3. iql_finetuned, all trials
     4. general fine-tuned on the held-out terrain; general_finetuned there, all trials
+    5. general on the training terrains, all trials
 
     python docs/results/paper-scale/online.py RUN OUT --per-terrain docs/results/paper-scale/cells.json
-        [--trials 10] [--workers 2] [--phases 1,2,3,4] [--summarize]
+        [--trials 10] [--workers 2] [--phases 1,2,3,4,5] [--summarize]
 
 OUT gets trials.jsonl (every trial as it finishes; a rerun resumes), cells.json,
 summary.json and table.md: per terrain every method with finished checkpoints, beside the
@@ -49,7 +50,7 @@ def main() -> None:
     ap.add_argument("--per-terrain", required=True, help="offline.py's cells.json (per-terrain IQL and BC trials)")
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--phases", default="1,2,3,4", help="which phases to run, comma-separated")
+    ap.add_argument("--phases", default="1,2,3,4,5", help="which phases to run, comma-separated")
     ap.add_argument("--summarize", action="store_true",
                     help="train and run nothing: summarize the trials the log holds so far (a run still going)")
     ap.add_argument("--preset", default="paper", help="the run's preset (tiny: to try this script in a minute)")
@@ -93,10 +94,11 @@ def main() -> None:
         evaluate("general", c.training_terrains, first)
     if 3 in phases:
         evaluate("iql_finetuned", c.training_terrains, args.trials)
-        evaluate("general", c.training_terrains, args.trials)
     if 4 in phases:
         finetune("general", c.held_out_terrains)
         evaluate("general_finetuned", c.held_out_terrains, args.trials)
+    if 5 in phases:
+        evaluate("general", c.training_terrains, args.trials)
 
     def finished(method: str, t: str, s: int) -> bool:
         f = folder(method, t, s)
