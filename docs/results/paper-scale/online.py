@@ -14,17 +14,21 @@ short still has its early claims complete:
     2. per-terrain IQL fine-tuned; iql_finetuned 3 trials per seed; general on the
        training terrains 3 trials per seed
     3. iql_finetuned, all trials
-    4. general fine-tuned on the held-out terrain; general_finetuned there, all trials
-    5. general on the training terrains, all trials
+    4. the demonstrators (scripted, simulated teleop) on the training terrains and
+       vertical downward on every terrain, on the same evaluation seeds (paired with the
+       policies: on a particle terrain the bed moves a return more than methods differ)
+    5. general fine-tuned on the held-out terrain; general_finetuned there, all trials
+    6. general on the training terrains, all trials
 
     python docs/results/paper-scale/online.py RUN OUT --per-terrain docs/results/paper-scale/cells.json
-        [--trials 10] [--workers 2] [--phases 1,2,3,4,5] [--summarize]
+        [--trials 10] [--workers 2] [--phases 1,2,3,4,5,6] [--summarize]
 
 OUT gets trials.jsonl (every trial as it finishes; a rerun resumes), cells.json,
 summary.json and table.md: per terrain every method with finished checkpoints, beside the
 per-terrain IQL and BC of `--per-terrain` (offline.py's cells.json, the same evaluation
 seeds and checkpoints) and the datasets' demonstrations; and paired by evaluation seed:
-iql_finetuned - iql, general - iql, general_finetuned - general.
+iql_finetuned - iql, general - iql, general_finetuned - general, and IQL (offline and
+fine-tuned) minus each demonstrator.
 """
 
 from __future__ import annotations
@@ -50,7 +54,7 @@ def main() -> None:
     ap.add_argument("--per-terrain", required=True, help="offline.py's cells.json (per-terrain IQL and BC trials)")
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--phases", default="1,2,3,4,5", help="which phases to run, comma-separated")
+    ap.add_argument("--phases", default="1,2,3,4,5,6", help="which phases to run, comma-separated")
     ap.add_argument("--summarize", action="store_true",
                     help="train and run nothing: summarize the trials the log holds so far (a run still going)")
     ap.add_argument("--preset", default="paper", help="the run's preset (tiny: to try this script in a minute)")
@@ -71,6 +75,13 @@ def main() -> None:
     def cells(method: str, terrains) -> dict:
         return {(t, method, s): (t, checkpoint_spec(folder(method, t, s), z[t]), s)
                 for t in terrains for s in c.train_seeds}
+
+    def baselines() -> dict:
+        runs = {(t, f"demos_{src}", None): (t, {"kind": "demonstrator", "name": src}, None)
+                for t in c.training_terrains for src in ("scripted", "teleop")}
+        runs.update({(t, "vertical_downward", None): (t, {"kind": "baseline", "name": "vertical_downward"}, None)
+                     for t in all_terrains})
+        return runs
 
     def evaluate(method: str, terrains, trials: int) -> None:
         evaluate_cells(cells(method, terrains), eval_seeds(trials), args.workers,
@@ -95,16 +106,19 @@ def main() -> None:
     if 3 in phases:
         evaluate("iql_finetuned", c.training_terrains, args.trials)
     if 4 in phases:
+        evaluate_cells(baselines(), eval_seeds(args.trials), args.workers, "demonstrators and vertical downward",
+                       log=log)
+    if 5 in phases:
         finetune("general", c.held_out_terrains)
         evaluate("general_finetuned", c.held_out_terrains, args.trials)
-    if 5 in phases:
+    if 6 in phases:
         evaluate("general", c.training_terrains, args.trials)
 
     def finished(method: str, t: str, s: int) -> bool:
         f = folder(method, t, s)
         return (f / "done.json").exists() if method.endswith("_finetuned") else latest_checkpoint(f) is not None
 
-    wanted = {}
+    wanted = baselines()
     for method, terrains in (("iql_finetuned", c.training_terrains), ("general", all_terrains),
                              ("general_finetuned", c.held_out_terrains)):
         ready = [t for t in terrains if all(finished(method, t, s) for s in c.train_seeds)]
@@ -129,7 +143,8 @@ def main() -> None:
     summary = {"config": c.to_dict(), "versions": versions(), "trials_per_cell_and_seed_asked": args.trials,
                "z_demo": z, "per_terrain_cells": args.per_terrain, "cells": {}, "paired": {}}
     lines = list(TABLE_HEADER)
-    order = ("iql", "iql_finetuned", "general", "general_finetuned", "bc")
+    order = ("iql", "iql_finetuned", "general", "general_finetuned", "bc", "demos_scripted", "demos_teleop",
+             "vertical_downward")
     for t in all_terrains:
         rows = {m: cell_stats(table[t][m]) for m in order if table[t].get(m)}
         if t in c.training_terrains:
@@ -143,6 +158,8 @@ def main() -> None:
     pairs = [(t, "iql_finetuned", "iql") for t in c.training_terrains]
     pairs += [(t, "general", "iql") for t in c.training_terrains]
     pairs += [(t, "general_finetuned", "general") for t in c.held_out_terrains]
+    pairs += [(t, m, f"demos_{src}") for t in c.training_terrains for m in ("iql", "iql_finetuned")
+              for src in ("scripted", "teleop")]
     for t, a, b in pairs:
         p = paired_difference(table[t].get(a, []), table[t].get(b, []), "a")
         if p is None:
