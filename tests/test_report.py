@@ -30,7 +30,14 @@ from excavrl.experiments.report import (
     validate_results,
     write_report,
 )
-from excavrl.experiments.stats import all_cell_stats, bootstrap_ci, cell_stats, iqm, jamming_free_rate
+from excavrl.experiments.stats import (
+    all_cell_stats,
+    bootstrap_ci,
+    cell_stats,
+    iqm,
+    jamming_free_rate,
+    paired_difference,
+)
 from excavrl.experiments.tables import table2
 
 TRAINING = ["sand", "pea_pebbles", "marble_chips", "red_mulch", "wood_blocks"]
@@ -307,6 +314,40 @@ def test_bootstrap_resamples_seeds_so_seed_spread_widens_the_interval():
     lo_1, hi_1, method_1 = bootstrap_ci(x, [7] * 20)
     assert (lo_1, hi_1) == (lo_t, hi_t) and "1 training seed" in method_1
     assert np.isnan(bootstrap_ci([1.0])[0])
+
+
+def _trials_on_beds(bed_effect, gain, train_seeds):
+    """One trial per (evaluation seed, training seed): the seed's bed effect plus the method's gain."""
+    return [{"seed": 5_000_000 + i, "train_seed": ts, "return": float(b + gain + 0.1 * ts)}
+            for i, b in enumerate(bed_effect) for ts in train_seeds]
+
+
+def test_paired_difference_sees_a_consistent_gain_the_cells_intervals_hide():
+    beds = np.random.default_rng(5).normal(-50.0, 20.0, 10)  # the bed moves a return by ~20
+    a, b = _trials_on_beds(beds, 2.0, [0, 1, 2]), _trials_on_beds(beds, 0.0, [0, 1, 2])
+    p = paired_difference(a, b)
+    assert p["seeds"] == list(range(5_000_000, 5_000_010)) and p["a_better"] == 10
+    assert p["mean"] == pytest.approx(2.0) and p["ci_low"] > 1.9 and p["ci_high"] < 2.1
+    lo_a, _, _ = bootstrap_ci([t["return"] for t in a], [t["train_seed"] for t in a])
+    _, hi_b, _ = bootstrap_ci([t["return"] for t in b], [t["train_seed"] for t in b])
+    assert lo_a < hi_b  # unpaired, the two cells' intervals overlap
+    # Only the seeds both ran are paired; none shared: None.
+    assert paired_difference(a, b[3:])["seeds"] == list(range(5_000_001, 5_000_010))
+    assert paired_difference(a[:3], b[3:]) is None
+    assert np.isnan(paired_difference(a[:3], b[:3])["ci_low"])  # one seed: no interval
+
+
+def test_return_claims_use_the_paired_interval():
+    results = make_results()
+    beds = np.random.default_rng(6).normal(-40.0, 20.0, 10)
+    for t in TRAINING:  # IQL 2 points above BC on every bed, the bed's spread 20
+        for m, gain in (("iql", 2.0), ("bc", 0.0)):
+            results["cells"][t][m]["trials"] = [{**tr, "return": r["return"]} for tr, r in
+                                                zip(results["cells"][t][m]["trials"],
+                                                    _trials_on_beds(beds, gain, [0]), strict=True)]
+    claim = _claims(results)[2]
+    assert claim["verdict"] == HOLDS_CI, claim["measured"]
+    assert "paired +2.00 [+2.00, +2.00] over 10 seeds" in claim["measured"]
 
 
 def test_cell_stats_hand_computed():

@@ -29,7 +29,7 @@ import numpy as np
 
 from excavrl.experiments.evaluate import _trial_key, checkpoint_spec, eval_seeds, evaluate_cells
 from excavrl.experiments.reproduce import Pipeline, _run_train_job, preset
-from excavrl.experiments.stats import bootstrap_ci, cell_stats
+from excavrl.experiments.stats import cell_stats, paired_difference
 from excavrl.runtime.parallel import run_tasks
 from excavrl.runtime.provenance import versions, write_json_atomic
 
@@ -58,27 +58,11 @@ def table_row(terrain: str, method: str, st: dict) -> str:
             f"{f['max_contact_force_max_N']} |")
 
 
-def paired_difference(a: list[dict], b: list[dict], a_name: str) -> dict | None:
-    """Method a minus method b, paired by evaluation seed: on each seed both have trials on,
-    the mean return over a's training seeds minus b's; a bootstrap CI over those seeds.
-    `<a_name>_better` counts the seeds where a did better."""
-    per_seed = ({}, {})
-    for trials, acc in zip((a, b), per_seed, strict=True):
-        for tr in trials:
-            acc.setdefault(tr["seed"], []).append(tr["return"])
-    seeds = sorted(set(per_seed[0]) & set(per_seed[1]))
-    if not seeds:
-        return None
-    d = np.array([np.mean(per_seed[0][s]) - np.mean(per_seed[1][s]) for s in seeds])
-    low, high, _ = bootstrap_ci(d)
-    return {"seeds": seeds, "diff": d.tolist(), "mean": float(d.mean()), "ci_low": low, "ci_high": high,
-            "median": float(np.median(d)), f"{a_name}_better": int((d > 0).sum())}
-
-
-def paired_row(terrain: str, p: dict, a_name: str) -> str:
+def paired_row(terrain: str, p: dict) -> str:
+    """One row of a paired comparison (`stats.paired_difference`)."""
     n = len(p["diff"])
     return (f"| {terrain} | {n} | {p['mean']:+.1f} [{p['ci_low']:+.1f}, {p['ci_high']:+.1f}] | {p['median']:+.1f} | "
-            f"{p[f'{a_name}_better']} of {n} |")
+            f"{p['a_better']} of {n} |")
 
 
 def main() -> None:
@@ -144,11 +128,12 @@ def main() -> None:
               "|---|---:|---:|---:|---:|"]
     summary["paired_iql_minus_bc"] = {}
     for t in c.training_terrains:
-        p = paired_difference(table[t]["iql"], table[t]["bc"], "iql")
+        p = paired_difference(table[t]["iql"], table[t]["bc"])
         if p is None:
             continue
-        summary["paired_iql_minus_bc"][t] = p
-        lines.append(paired_row(t, p, "iql"))
+        summary["paired_iql_minus_bc"][t] = {**{k: v for k, v in p.items() if k != "a_better"},
+                                            "iql_better": p["a_better"]}
+        lines.append(paired_row(t, p))
     write_json_atomic(out / "summary.json", summary)
     (out / "table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -37,11 +37,11 @@ import argparse
 import json
 from pathlib import Path
 
-from offline import TABLE_HEADER, demo_stats, paired_difference, paired_row, table_row
+from offline import TABLE_HEADER, demo_stats, paired_row, table_row
 
 from excavrl.experiments.evaluate import _trial_key, checkpoint_spec, eval_seeds, evaluate_cells
 from excavrl.experiments.reproduce import Pipeline, _run_finetune_job, _run_train_job, preset
-from excavrl.experiments.stats import cell_stats
+from excavrl.experiments.stats import cell_stats, paired_difference
 from excavrl.learning.checkpoint import latest_checkpoint
 from excavrl.runtime.parallel import run_tasks
 from excavrl.runtime.provenance import versions, write_json_atomic
@@ -161,11 +161,11 @@ def main() -> None:
     pairs += [(t, m, f"demos_{src}") for t in c.training_terrains for m in ("iql", "iql_finetuned")
               for src in ("scripted", "teleop")]
     for t, a, b in pairs:
-        p = paired_difference(table[t].get(a, []), table[t].get(b, []), "a")
+        p = paired_difference(table[t].get(a, []), table[t].get(b, []))
         if p is None:
             continue
         summary["paired"][f"{t}: {a} - {b}"] = p
-        lines.append(paired_row(f"{t}: {a} - {b}", p, "a"))
+        lines.append(paired_row(f"{t}: {a} - {b}", p))
     write_json_atomic(out / "summary.json", summary)
     (out / "table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -55,7 +55,7 @@ import numpy as np
 
 from ..runtime.provenance import write_atomic
 from . import figures as fg
-from .stats import BOOT_SEED, N_BOOT, all_cell_stats, jamming_free_rate, pooled_trials
+from .stats import BOOT_SEED, N_BOOT, all_cell_stats, jamming_free_rate, paired_difference, pooled_trials
 from .tables import table2, table3, write_table
 
 RESULTS_FILE = "results.json"
@@ -68,7 +68,7 @@ SERVES_MIN_SUCCESS = 0.8  # claim 5: a policy "serves" a terrain with no jam and
 DEMOS = fg.DEMOS
 JAM_FREE_POLICIES = ("iql", "iql_finetuned")  # claim 6: the learned policies compared with the demonstrations
 
-HOLDS_CI = "holds (CI separated)"
+HOLDS_CI = "holds (CI clear)"
 HOLDS_MEANS = "holds on means"
 HOLDS = "holds"
 FAILS = "does not hold"
@@ -245,15 +245,23 @@ def _higher(a: dict | None, b: dict | None, key: str, lo: str, hi: str) -> tuple
     return a[key] > b[key], sep
 
 
-def _compare_returns(stats: dict, terrains: Sequence[str], a: str, b: str) -> tuple[list, list[str]]:
-    """Per terrain: does method a's return mean beat b's (and are their CIs separated)? With the text."""
+def _compare_returns(results: dict, stats: dict, terrains: Sequence[str], a: str, b: str) -> tuple[list, list[str]]:
+    """Per terrain: does method a's return mean beat b's, and is the paired difference's
+    interval above zero (both ran on the same evaluation seeds)? With the text."""
     outcomes, parts = [], []
     for t in terrains:
         sa, sb = _cell(stats, t, a), _cell(stats, t, b)
-        o = _higher(sa, sb, "return_mean", "return_ci_low", "return_ci_high")
-        outcomes.append(o)
-        parts.append(f"{t} not measured" if o[0] is None else
-                     f"{t} {a} {sa['return_mean']:.2f} vs {b} {sb['return_mean']:.2f}" + (" (CI sep.)" if o[1] else ""))
+        if sa is None or sb is None or sa["return_mean"] is None or sb["return_mean"] is None:
+            outcomes.append((None, False))
+            parts.append(f"{t} not measured")
+            continue
+        cells = results["cells"][t]
+        p = paired_difference(cells[a]["trials"], cells[b]["trials"])
+        clear = p is not None and p["ci_low"] > 0  # nan (one seed) is never clear
+        outcomes.append((sa["return_mean"] > sb["return_mean"], clear))
+        parts.append(f"{t} {a} {sa['return_mean']:.2f} vs {b} {sb['return_mean']:.2f}"
+                     + ("" if p is None else f", paired {p['mean']:+.2f} [{p['ci_low']:+.2f}, {p['ci_high']:+.2f}] "
+                        f"over {len(p['seeds'])} seeds"))
     return outcomes, parts
 
 
@@ -279,7 +287,7 @@ def claim_vertical_jams(results: dict, stats: dict) -> dict:
 
 def claim_iql_beats_bc(results: dict, stats: dict) -> dict:
     training = results["terrains"]["training"]
-    outcomes, parts = _compare_returns(stats, training, "iql", "bc")
+    outcomes, parts = _compare_returns(results, stats, training, "iql", "bc")
     wins = sum(bool(o[0]) for o in outcomes)
     return {"id": 2, "claim": f"Offline RL (IQL) beats BC on all {len(training)} training terrains (return mean).",
             "paper": "Table 2: IQL above BC on all 5 terrains.",
@@ -313,7 +321,7 @@ def claim_faster_gentler(results: dict, stats: dict) -> dict:
 def claim_finetuning(results: dict, stats: dict) -> dict:
     training = results["terrains"]["training"]
     need = math.ceil(FINETUNE_FRACTION * len(training))
-    outcomes, parts = _compare_returns(stats, training, "iql_finetuned", "iql")
+    outcomes, parts = _compare_returns(results, stats, training, "iql_finetuned", "iql")
     wins = sum(bool(o[0]) for o in outcomes)
     return {"id": 4, "claim": f"Fine-tuning improves IQL on >= {need} of {len(training)} training terrains "
             "(return mean).", "paper": "Table 2: 3 of 5 improved (sand, pea pebbles, marble chips).",
@@ -377,7 +385,7 @@ CLAIMS: tuple[Callable[[dict, dict], dict], ...] = (claim_vertical_jams, claim_i
 
 def evaluate_claims(results: dict, stats: dict) -> list[dict]:
     """The paper's six claims, each {"id", "claim", "paper", "measured", "verdict"}; verdict one of
-    "holds (CI separated)", "holds on means", "holds" (no interval applies), "does not hold", "not measured"."""
+    "holds (CI clear)", "holds on means", "holds" (no interval applies), "does not hold", "not measured"."""
     return [claim(results, stats) for claim in CLAIMS]
 
 

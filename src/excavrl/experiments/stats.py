@@ -21,6 +21,11 @@ Choices (duration and force are each chosen so that jamming can never make a met
   train_seed null) it resamples trials only and says so in `return_ci_method`.
 - IQM: the interquartile mean (mean of the middle 50% of sorted values, 25% cut from each
   end as scipy.stats.trim_mean(x, 0.25) and rliable compute it).
+- paired difference of two methods' returns: every method runs on the same evaluation
+  seeds, so on each seed both ran the per-seed means (over training seeds) are
+  subtracted, and the interval is a bootstrap over those evaluation seeds. The bed and
+  the first contact point move a return more than methods differ, and pairing removes
+  that: the difference's interval is much narrower than the two cells' intervals.
 - jamming-free rate at a force limit F: the fraction of trials that did not jam and whose
   maximum contact force stayed at or below F (the paper's "maximum contact force
   allowed"); non-decreasing in F, reaching 1 - jam rate.
@@ -95,6 +100,27 @@ def bootstrap_ci(values: Sequence[float], groups: Sequence | None = None, *, n_b
     alpha = 100.0 * (1.0 - confidence) / 2.0
     low, high = np.percentile(means, [alpha, 100.0 - alpha])
     return float(low), float(high), method
+
+
+def paired_difference(a: Sequence[dict], b: Sequence[dict], *, n_boot: int = N_BOOT, seed: int = BOOT_SEED
+                      ) -> dict | None:
+    """Return of trials `a` minus trials `b`, paired by evaluation seed (module docstring).
+
+    Keys: seeds (the evaluation seeds both ran), diff (per seed: a's mean return over its
+    trials on that seed minus b's), mean, median, ci_low, ci_high (nan below 2 seeds),
+    a_better (seeds where the difference is > 0). None when no seed is shared.
+    """
+    per_seed: tuple[dict, dict] = ({}, {})
+    for trials, acc in zip((a, b), per_seed, strict=True):
+        for tr in trials:
+            acc.setdefault(tr["seed"], []).append(tr["return"])
+    seeds = sorted(set(per_seed[0]) & set(per_seed[1]))
+    if not seeds:
+        return None
+    d = np.array([np.mean(per_seed[0][s]) - np.mean(per_seed[1][s]) for s in seeds])
+    low, high, _ = bootstrap_ci(d, n_boot=n_boot, seed=seed)
+    return {"seeds": seeds, "diff": d.tolist(), "mean": float(d.mean()), "median": float(np.median(d)),
+            "ci_low": low, "ci_high": high, "a_better": int((d > 0).sum())}
 
 
 def jamming_free_rate(trials: Sequence[dict], thresholds: Sequence[float]) -> np.ndarray:
