@@ -65,8 +65,9 @@ def paired_row(terrain: str, p: dict) -> str:
             f"{p['a_better']} of {n} |")
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def arguments(doc: str) -> argparse.ArgumentParser:
+    """The command line this script and online.py share: RUN OUT and how to run."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
     ap.add_argument("run")
     ap.add_argument("out")
     ap.add_argument("--trials", type=int, default=10)
@@ -74,7 +75,11 @@ def main() -> None:
     ap.add_argument("--summarize", action="store_true",
                     help="train and run nothing: summarize the trials the log holds so far (a run still going)")
     ap.add_argument("--preset", default="paper", help="the run's preset (tiny: to try this script in a minute)")
-    args = ap.parse_args()
+    return ap
+
+
+def main() -> None:
+    args = arguments(__doc__).parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = dataclasses.replace(preset(args.preset), held_out_terrains=())

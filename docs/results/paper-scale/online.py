@@ -33,11 +33,10 @@ fine-tuned) minus each demonstrator.
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
-from offline import TABLE_HEADER, demo_stats, paired_row, table_row
+from offline import TABLE_HEADER, arguments, demo_stats, paired_row, table_row
 
 from excavrl.experiments.evaluate import _trial_key, checkpoint_spec, eval_seeds, evaluate_cells
 from excavrl.experiments.reproduce import Pipeline, _run_finetune_job, _run_train_job, preset
@@ -48,16 +47,9 @@ from excavrl.runtime.provenance import versions, write_json_atomic
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("run")
-    ap.add_argument("out")
+    ap = arguments(__doc__)
     ap.add_argument("--per-terrain", required=True, help="offline.py's cells.json (per-terrain IQL and BC trials)")
-    ap.add_argument("--trials", type=int, default=10)
-    ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--phases", default="1,2,3,4,5,6", help="which phases to run, comma-separated")
-    ap.add_argument("--summarize", action="store_true",
-                    help="train and run nothing: summarize the trials the log holds so far (a run still going)")
-    ap.add_argument("--preset", default="paper", help="the run's preset (tiny: to try this script in a minute)")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
