@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +29,7 @@ import numpy as np
 from excavrl.experiments.evaluate import _trial_key, checkpoint_spec, eval_seeds, evaluate_cells
 from excavrl.experiments.reproduce import Pipeline, _run_train_job, preset
 from excavrl.experiments.stats import cell_stats, paired_difference
+from excavrl.runtime.episode_log import read_log
 from excavrl.runtime.parallel import run_tasks
 from excavrl.runtime.provenance import versions, write_json_atomic
 
@@ -63,6 +63,11 @@ def paired_row(terrain: str, p: dict) -> str:
     n = len(p["diff"])
     return (f"| {terrain} | {n} | {p['mean']:+.1f} [{p['ci_low']:+.1f}, {p['ci_high']:+.1f}] | {p['median']:+.1f} | "
             f"{p['a_better']} of {n} |")
+
+
+def logged_trials(log: Path) -> dict[str, dict]:
+    """The trials an evaluation log holds, by task key (torn lines skipped: `read_log`)."""
+    return {key: {k: v for k, v in row.items() if k != "task_key"} for key, row in read_log(log).items()}
 
 
 def arguments(doc: str) -> argparse.ArgumentParser:
@@ -101,13 +106,7 @@ def main() -> None:
                 cells[(t, m, s)] = (t, checkpoint_spec(pipe._policy_dir(m, t, s), z), s)
     # A few trials first, then the rest: a run cut short leaves every cell with some trials.
     if args.summarize:
-        logged = {}
-        for line in (out / "trials.jsonl").read_text().splitlines():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            logged[row.pop("task_key")] = row
+        logged = logged_trials(out / "trials.jsonl")
         trials = {k: [{**logged[key], "train_seed": sp[2]} for seed in eval_seeds(args.trials)
                       if (key := _trial_key((sp[0], sp[1], seed))) in logged] for k, sp in cells.items()}
     else:

@@ -36,7 +36,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from offline import TABLE_HEADER, arguments, demo_stats, paired_row, table_row
+from offline import TABLE_HEADER, arguments, demo_stats, logged_trials, paired_row, table_row
 
 from excavrl.experiments.evaluate import _trial_key, checkpoint_spec, eval_seeds, evaluate_cells
 from excavrl.experiments.reproduce import Pipeline, _run_finetune_job, _run_train_job, preset
@@ -115,13 +115,7 @@ def main() -> None:
                              ("general_finetuned", c.held_out_terrains)):
         ready = [t for t in terrains if all(finished(method, t, s) for s in c.train_seeds)]
         wanted.update(cells(method, ready))
-    logged = {}
-    for line in log.read_text().splitlines() if log.exists() else []:
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue  # a line cut by a kill
-        logged[row.pop("task_key")] = row
+    logged = logged_trials(log)
     table: dict = {t: {} for t in all_terrains}
     for (t, m, s), spec in wanted.items():
         trials = [{**logged[key], "train_seed": s} for seed in eval_seeds(args.trials)

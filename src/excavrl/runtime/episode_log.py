@@ -17,7 +17,7 @@ from pathlib import Path
 from .parallel import run_tasks
 
 
-def _read_log(path: Path, is_current: Callable[[dict], bool]) -> dict[str, dict]:
+def read_log(path: Path, is_current: Callable[[dict], bool] = lambda row: True) -> dict[str, dict]:
     """The log's rows by `task_key`, keeping those `is_current` accepts (later lines win)."""
     done: dict[str, dict] = {}
     if not path.exists():
@@ -57,7 +57,7 @@ def run_resumable(fn: Callable[[tuple], dict], tasks: list, task_key: Callable[[
     first with the tasks left to run (e.g. to settle their beds). `start_method` as in
     `run_tasks` ("forkserver" once this process has run torch).
     """
-    done = _read_log(path, is_current)
+    done = read_log(path, is_current)
     todo = [t for t in tasks if task_key(t) not in done]
     if before is not None:
         before(todo)
