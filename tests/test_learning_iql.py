@@ -17,6 +17,7 @@ from excavrl.learning.iql import (
     actor_loss,
     advantage_weights,
     critic_loss,
+    dataset_reward_scale,
     expectile_loss,
     expectile_weight,
     polyak_update_,
@@ -96,6 +97,19 @@ def test_polyak_moves_target_by_tau():
 def test_reward_scale_is_1000_over_return_range():
     assert reward_scale([-30.0, -10.0, -20.0]) == pytest.approx(1000.0 / 20.0)
     assert reward_scale([-5.0]) == 1.0
+
+
+def test_unjammed_reward_scale_ignores_the_jammed_returns():
+    from types import SimpleNamespace as Ep
+
+    eps = [Ep(episode_return=-30.0, jammed=False), Ep(episode_return=-10.0, jammed=False),
+           Ep(episode_return=-990.0, jammed=True)]
+    assert dataset_reward_scale(eps, "trajectory_range") == pytest.approx(1000.0 / 980.0)
+    assert dataset_reward_scale(eps, "unjammed_range") == pytest.approx(1000.0 / 20.0)
+    assert dataset_reward_scale(eps[2:], "unjammed_range") == 1.0  # all jammed: all returns (one here)
+    assert dataset_reward_scale(eps, "none") == 1.0
+    with pytest.raises(ValueError, match="unjammed_range"):
+        dataset_reward_scale(eps, "jam_free")
 
 
 def test_gaussian_actor_log_prob_and_log_std_clip():

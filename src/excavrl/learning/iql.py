@@ -64,7 +64,9 @@ class IQLConfig:
     # ~45k transitions (too long an offline training is known to hurt: evaluate along it).
     steps: int = 50_000
     actor_schedule: Literal["cosine", "constant"] = "cosine"  # offline actor LR schedule
-    reward_scaling: Literal["trajectory_range", "none"] = "trajectory_range"  # 1000 / return range, or 1
+    # 1000 / return range (the reference), the same over the trajectories that did not jam
+    # (one jammed demo's penalty sets the reference's range: `dataset_reward_scale`), or 1.
+    reward_scaling: Literal["trajectory_range", "unjammed_range", "none"] = "trajectory_range"
     adam: Literal["fused", "foreach", "for-loop"] = "fused"  # torch.optim.Adam implementation (same math)
     # torch.compile the update (same math, fused kernels): ~15% more updates/s in bench_train,
     # after 10-90 s of compilation; needs a C++ compiler at run time.
@@ -88,8 +90,8 @@ class IQLConfig:
             "batch_size": (self.batch_size >= 1, ">= 1"),
             "steps": (self.steps >= 0, ">= 0"),
             "actor_schedule": (self.actor_schedule in ("cosine", "constant"), "'cosine' or 'constant'"),
-            "reward_scaling": (self.reward_scaling in ("trajectory_range", "none"),
-                               "'trajectory_range' or 'none'"),
+            "reward_scaling": (self.reward_scaling in REWARD_SCALINGS,
+                               "'trajectory_range', 'unjammed_range' or 'none'"),
             "adam": (self.adam in ("fused", "foreach", "for-loop"), "'fused', 'foreach' or 'for-loop'"),
             "compile": (isinstance(self.compile, bool), "True or False"),
             "seed": (self.seed >= 0, ">= 0"),
@@ -161,6 +163,27 @@ def reward_scale(returns: Sequence[float]) -> float:
         raise ValueError("reward_scale: no trajectories.")
     spread = float(max(returns) - min(returns))
     return 1000.0 / spread if spread > 1e-8 else 1.0
+
+
+REWARD_SCALINGS = ("trajectory_range", "unjammed_range", "none")
+
+
+def dataset_reward_scale(episodes: Sequence, mode: str) -> float:
+    """The reward scale of `IQLConfig.reward_scaling` for these episodes (`.episode_return`, `.jammed`).
+
+    "unjammed_range" exists because a jam's horizon-long penalty dwarfs every other return:
+    with the reference's rule one jammed demonstration sets the scale (sand's paper-scale data:
+    1.03 with it, 12.6 without), and with it the advantage weights' effective temperature.
+    Without an unjammed episode it falls back to all of them.
+    """
+    if mode not in REWARD_SCALINGS:
+        raise ValueError(f"reward_scaling={mode!r}; valid: {', '.join(REWARD_SCALINGS)}.")
+    if mode == "none":
+        return 1.0
+    returns = [ep.episode_return for ep in episodes]
+    if mode == "unjammed_range":
+        returns = [ep.episode_return for ep in episodes if not ep.jammed] or returns
+    return reward_scale(returns)
 
 
 # --- schedules ---------------------------------------------------------------------------

@@ -35,7 +35,7 @@ from .encoders import (
     demo_vae_loss,
     trajectory_vae_loss,
 )
-from .iql import IQLAgent, IQLConfig, reward_scale
+from .iql import IQLAgent, IQLConfig, dataset_reward_scale
 from .normalization import Normalizer
 from .transitions import ReplayBuffer, Transitions, augment_observations, observation_names, to_transitions
 
@@ -330,7 +330,7 @@ def _train_policy(algo: str, episodes: Sequence[Episode], out_dir: str | Path, c
     data = _dataset(episodes, encoders, cfg.seed)
     names = observation_names(encoders)
     returns = [ep.episode_return for ep in episodes]
-    scale = reward_scale(returns) if getattr(cfg, "reward_scaling", "none") == "trajectory_range" else 1.0
+    scale = dataset_reward_scale(episodes, getattr(cfg, "reward_scaling", "none"))  # BC: none
     obs_norm = Normalizer.fit(data.obs, names)
     act_norm = Normalizer.fit(data.act, ACT_NAMES)
     agent_cls, _ = _AGENTS[algo]

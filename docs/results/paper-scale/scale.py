@@ -1,0 +1,131 @@
+"""Issue 4's reward-scale question at the paper's scale, on offline.py's and online.py's run folder.
+
+The reference scales rewards by 1000 / (max - min trajectory return). One jammed
+demonstration sets that range: sand's data (one jam) and the union the general policy
+trains on get 1.03, the rigid terrains' data 6.5-12.0, and the advantage weights
+exp(beta A) clip for 2-3% of a batch against 29-30%. Each variant retrains one kind of
+policy with another `IQLConfig.reward_scaling`, everything else as in the paper preset
+(same encoders, data, 20 000 updates, 3 training seeds), and evaluates it on the shared
+evaluation seeds, paired with the reference-scale checkpoints' trials:
+
+    sand_unjammed      sand's IQL, scale from the unjammed demos (12.6 instead of 1.03)
+    pea_none           pea pebbles' IQL, scale 1 (instead of 11.4): a softer specialist
+    general_unjammed   the general IQL, scale from the unjammed demos (6.3 instead of 1.03),
+                       on every terrain including the held-out one
+
+    python docs/results/paper-scale/scale.py RUN OUT --per-terrain docs/results/paper-scale/cells.json
+        --online docs/results/paper-scale/online/cells.json [--variants ...] [--trials 10] [--summarize]
+
+Checkpoints go to RUN/ablations/reward_scale/VARIANT/seedS. Each variant is trained, then
+evaluated 3 trials per seed on its terrains, then the rest; OUT gets trials.jsonl (a rerun
+resumes), cells.json, summary.json and table.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+from offline import TABLE_HEADER, arguments, logged_trials, paired_row, table_row
+
+from excavrl.experiments.evaluate import _trial_key, checkpoint_spec, eval_seeds, evaluate_cells
+from excavrl.experiments.reproduce import Pipeline, _run_train_job, preset
+from excavrl.experiments.stats import cell_stats, paired_difference
+from excavrl.learning.checkpoint import latest_checkpoint
+from excavrl.learning.iql import dataset_reward_scale
+from excavrl.runtime.parallel import run_tasks
+from excavrl.runtime.provenance import versions, write_json_atomic
+
+# variant -> (policy kind, its training terrain (None: all), reward_scaling, the reference method it pairs with)
+VARIANTS = {
+    "sand_unjammed": ("iql", "sand", "unjammed_range", "iql"),
+    "pea_none": ("iql", "pea_pebbles", "none", "iql"),
+    "general_unjammed": ("general", None, "unjammed_range", "general"),
+}
+
+
+def main() -> None:
+    ap = arguments(__doc__)
+    ap.add_argument("--per-terrain", required=True, help="offline.py's cells.json (per-terrain IQL and BC trials)")
+    ap.add_argument("--online", required=True, help="online.py's cells.json (general and demonstrator trials)")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help="which variants, comma-separated, in order")
+    args = ap.parse_args()
+    variants = args.variants.split(",")
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        ap.error(f"unknown variant(s) {', '.join(unknown)}; valid: {', '.join(VARIANTS)}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    pipe = Pipeline(preset(args.preset), Path(args.run), workers=args.workers)
+    c = pipe.cfg
+    pipe.data()
+    pipe.encoders()
+    log = out / "trials.jsonl"
+    z = {t: pipe._z_demo(t) for t in c.training_terrains + c.held_out_terrains}
+
+    def folder(variant: str, seed: int) -> Path:
+        return pipe.out / "ablations" / "reward_scale" / variant / f"seed{seed}"
+
+    def terrains_of(variant: str) -> tuple[str, ...]:
+        terrain = VARIANTS[variant][1]
+        return c.training_terrains + c.held_out_terrains if terrain is None else (terrain,)
+
+    def cells(variant: str) -> dict:
+        return {(t, variant, s): (t, checkpoint_spec(folder(variant, s), z[t]), s)
+                for t in terrains_of(variant) for s in c.train_seeds}
+
+    for v in [] if args.summarize else variants:
+        kind, terrain, scaling, _ = VARIANTS[v]
+        tasks = [dataclasses.replace(job, dest=str(folder(v, s)), settings={**job.settings, "reward_scaling": scaling})
+                 for s in c.train_seeds if (job := pipe.train_task(kind, terrain, s, len(c.train_seeds)))]
+        run_tasks(_run_train_job, tasks, args.workers, f"{v}: train", on_result=print, start_method="forkserver")
+        for trials in dict.fromkeys((min(3, args.trials), args.trials)):
+            evaluate_cells(cells(v), eval_seeds(trials), args.workers, f"{v}: {trials} trials", log=log)
+
+    logged = logged_trials(log)
+    reference = json.loads(Path(args.per_terrain).read_text())
+    for t, row in json.loads(Path(args.online).read_text()).items():
+        reference.setdefault(t, {}).update(row)
+    table: dict = {}
+    summary = {"config": c.to_dict(), "versions": versions(), "trials_per_cell_and_seed_asked": args.trials,
+               "variants": {}, "cells": {}, "paired": {}}
+    lines, shown = list(TABLE_HEADER), set()
+    pair_lines = ["", "Paired by evaluation seed (the mean over training seeds on each seed, variant minus the "
+                  "reference scale's policy; bootstrap over the evaluation seeds):", "",
+                  "| terrain: variant - reference | seeds | return: mean [95% CI] | median | variant better on |",
+                  "|---|---:|---:|---:|---:|"]
+    for v in VARIANTS:
+        if not all(latest_checkpoint(folder(v, s)) is not None for s in c.train_seeds):
+            continue
+        kind, terrain, scaling, ref = VARIANTS[v]
+        eps = [ep for t in ((terrain,) if terrain else c.training_terrains) for ep in pipe.episodes(t)]
+        summary["variants"][v] = {"kind": kind, "reward_scaling": scaling,
+                                  "reward_scale": dataset_reward_scale(eps, scaling),
+                                  "reference_reward_scale": dataset_reward_scale(eps, "trajectory_range")}
+        for (t, _, s), spec in cells(v).items():
+            trials = [{**logged[key], "train_seed": s} for seed in eval_seeds(args.trials)
+                      if (key := _trial_key((spec[0], spec[1], seed))) in logged]
+            table.setdefault(t, {}).setdefault(v, []).extend(trials)
+        for t in terrains_of(v):
+            mine, theirs = table[t][v], reference.get(t, {}).get(ref, [])
+            for method, trials in ((v, mine), (ref, theirs), ("bc", reference.get(t, {}).get("bc", []))):
+                if trials and (t, method) not in shown:
+                    shown.add((t, method))
+                    st = cell_stats(trials)
+                    summary["cells"].setdefault(t, {})[method] = st
+                    lines.append(table_row(t, method, st))
+            p = paired_difference(mine, theirs)
+            if p is not None:
+                summary["paired"][f"{t}: {v} - {ref}"] = p
+                pair_lines.append(paired_row(f"{t}: {v} - {ref}", p))
+    write_json_atomic(out / "cells.json", table)
+    write_json_atomic(out / "summary.json", summary)
+    lines += pair_lines
+    (out / "table.md").write_text("\n".join(lines) + "\n")
+    print(json.dumps(summary["variants"], indent=1))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
