@@ -30,6 +30,20 @@ def test_stage_runs_once_per_input_hash_and_clears_other_outputs(tmp_path):
     assert not (tmp_path / "demo" / "stale.txt").exists()  # never mixed with outputs of other inputs
 
 
+def test_a_run_folder_of_another_preset_is_refused_untouched(tmp_path):
+    held = json.dumps({"config": PRESETS["quick"].to_dict(), "versions": {}})
+    (tmp_path / "config.json").write_text(held)
+    (tmp_path / "stages").mkdir()
+    (tmp_path / "stages" / "data.json").write_text("{}")
+    with pytest.raises(ValueError, match="holds a run of the 'quick' preset.*new folder"):
+        _pipe(tmp_path, []).run()
+    assert (tmp_path / "config.json").read_text() == held
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["config.json", "data.json", "stages"]
+    (tmp_path / "config.json").write_text("[1, 2]")
+    with pytest.raises(ValueError, match="not a reproduction's config.json"):
+        _pipe(tmp_path, []).run()
+
+
 def test_config_errors_name_the_field():
     with pytest.raises(ValueError, match="demo_k"):
         ReproduceConfig("x", ("sand",), (), scripted_episodes=2, teleop_episodes=0, demo_k=3, train_seeds=(0,),

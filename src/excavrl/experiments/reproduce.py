@@ -403,6 +403,7 @@ class Pipeline:
         return write_report(self.out, progress=lambda m: self.log(f"  report: {m}"))
 
     def run(self) -> dict:
+        self._refuse_another_preset()
         self.out.mkdir(parents=True, exist_ok=True)
         write_json_atomic(self.out / "config.json", {"config": self.cfg.to_dict(), "versions": versions()})
         t0 = time.perf_counter()
@@ -416,6 +417,23 @@ class Pipeline:
         rep = self.report(films)
         self.wall["total"] = time.perf_counter() - t0
         return rep
+
+    def _refuse_another_preset(self) -> None:
+        """Refuse a run folder of another preset rather than clear its stages: a mistyped --out
+        would otherwise lose hours of the paper preset's work. The same preset with changed
+        settings resumes (the stages whose inputs still match are kept)."""
+        path = self.out / "config.json"
+        if not path.exists():
+            return
+        try:
+            held = json.loads(path.read_text())["config"]["preset"]
+        except (OSError, ValueError, KeyError, TypeError):
+            raise ValueError(f"{path} is not a reproduction's config.json, so {self.out} may hold something else: "
+                             f"give --out a new or empty folder.") from None
+        if held != self.cfg.preset:
+            raise ValueError(f"{self.out} holds a run of the {held!r} preset; running {self.cfg.preset!r} there "
+                             f"would clear its stages. Give --out a new folder (or delete {self.out} to start "
+                             f"over).")
 
 
 def _episodes_of(out: Path, seeds: dict, terrain: str, source: str | None = None) -> list:
