@@ -92,8 +92,8 @@ def main() -> None:
                "variants": {}, "cells": {}, "paired": {}}
     lines, shown = list(TABLE_HEADER), set()
     pair_lines = ["", "Paired by evaluation seed (the mean over training seeds on each seed, variant minus the "
-                  "reference scale's policy; bootstrap over the evaluation seeds):", "",
-                  "| terrain: variant - reference | seeds | return: mean [95% CI] | median | variant better on |",
+                  "reference scale's policy, and minus BC; bootstrap over the evaluation seeds):", "",
+                  "| terrain: variant - b | seeds | return: mean [95% CI] | median | variant better on |",
                   "|---|---:|---:|---:|---:|"]
     for v in VARIANTS:
         if not all(latest_checkpoint(folder(v, s)) is not None for s in c.train_seeds):
@@ -108,17 +108,19 @@ def main() -> None:
                       if (key := _trial_key((spec[0], spec[1], seed))) in logged]
             table.setdefault(t, {}).setdefault(v, []).extend(trials)
         for t in terrains_of(v):
-            mine, theirs = table[t][v], reference.get(t, {}).get(ref, [])
-            for method, trials in ((v, mine), (ref, theirs), ("bc", reference.get(t, {}).get("bc", []))):
+            mine = table[t][v]
+            for method, trials in ((v, mine), (ref, reference.get(t, {}).get(ref, [])),
+                                   ("bc", reference.get(t, {}).get("bc", []))):
                 if trials and (t, method) not in shown:
                     shown.add((t, method))
                     st = cell_stats(trials)
                     summary["cells"].setdefault(t, {})[method] = st
                     lines.append(table_row(t, method, st))
-            p = paired_difference(mine, theirs)
-            if p is not None:
-                summary["paired"][f"{t}: {v} - {ref}"] = p
-                pair_lines.append(paired_row(f"{t}: {v} - {ref}", p))
+            for other in dict.fromkeys((ref, "bc")):
+                p = paired_difference(mine, reference.get(t, {}).get(other, []))
+                if p is not None:
+                    summary["paired"][f"{t}: {v} - {other}"] = p
+                    pair_lines.append(paired_row(f"{t}: {v} - {other}", p))
     write_json_atomic(out / "cells.json", table)
     write_json_atomic(out / "summary.json", summary)
     lines += pair_lines
