@@ -83,14 +83,21 @@ def arguments(doc: str) -> argparse.ArgumentParser:
     return ap
 
 
-def main() -> None:
-    args = arguments(__doc__).parse_args()
+def open_run(args, cfg=None) -> tuple[Path, Pipeline, dict[str, list[float]]]:
+    """OUT (made), the pipeline on RUN with its data and encoders stages done (collected,
+    or resumed: they set the run's seeds and hashes), and each terrain's test-time z_demo."""
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = dataclasses.replace(preset(args.preset), held_out_terrains=())
-    pipe = Pipeline(cfg, Path(args.run), workers=args.workers)
-    pipe.data()  # the training terrains' episodes (collected, or resumed); sets the run's seeds and hashes
+    pipe = Pipeline(cfg or preset(args.preset), Path(args.run), workers=args.workers)
+    pipe.data()
     pipe.encoders()
+    c = pipe.cfg
+    return out, pipe, {t: pipe._z_demo(t) for t in c.training_terrains + c.held_out_terrains}
+
+
+def main() -> None:
+    args = arguments(__doc__).parse_args()
+    out, pipe, z_demo = open_run(args, dataclasses.replace(preset(args.preset), held_out_terrains=()))
     c = pipe.cfg
     jobs = [(m, t, s) for m in METHODS for s in c.train_seeds for t in c.training_terrains]
     tasks = [pipe.train_task(m, t, s, len(jobs)) for m, t, s in jobs]
@@ -100,10 +107,9 @@ def main() -> None:
 
     cells = {}
     for t in c.training_terrains:
-        z = pipe._z_demo(t)
         for m in METHODS:
             for s in c.train_seeds:
-                cells[(t, m, s)] = (t, checkpoint_spec(pipe._policy_dir(m, t, s), z), s)
+                cells[(t, m, s)] = (t, checkpoint_spec(pipe._policy_dir(m, t, s), z_demo[t]), s)
     # A few trials first, then the rest: a run cut short leaves every cell with some trials.
     if args.summarize:
         logged = logged_trials(out / "trials.jsonl")

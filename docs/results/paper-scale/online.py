@@ -36,10 +36,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from offline import TABLE_HEADER, arguments, demo_stats, logged_trials, paired_row, table_row
+from offline import TABLE_HEADER, arguments, demo_stats, logged_trials, open_run, paired_row, table_row
 
 from excavrl.experiments.evaluate import _trial_key, checkpoint_spec, eval_seeds, evaluate_cells
-from excavrl.experiments.reproduce import Pipeline, _run_finetune_job, _run_train_job, preset
+from excavrl.experiments.reproduce import _run_finetune_job, _run_train_job
 from excavrl.experiments.stats import cell_stats, paired_difference
 from excavrl.learning.checkpoint import latest_checkpoint
 from excavrl.runtime.parallel import run_tasks
@@ -51,15 +51,10 @@ def main() -> None:
     ap.add_argument("--per-terrain", required=True, help="offline.py's cells.json (per-terrain IQL and BC trials)")
     ap.add_argument("--phases", default="1,2,3,4,5,6", help="which phases to run, comma-separated")
     args = ap.parse_args()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    pipe = Pipeline(preset(args.preset), Path(args.run), workers=args.workers)
+    out, pipe, z = open_run(args)
     c = pipe.cfg
-    pipe.data()
-    pipe.encoders()
     log = out / "trials.jsonl"
     all_terrains = c.training_terrains + c.held_out_terrains
-    z = {t: pipe._z_demo(t) for t in all_terrains}
 
     def folder(method: str, terrain: str, seed: int) -> Path:
         return pipe._policy_dir(method, None if method == "general" else terrain, seed)

@@ -27,10 +27,10 @@ import dataclasses
 import json
 from pathlib import Path
 
-from offline import TABLE_HEADER, arguments, logged_trials, paired_row, table_row
+from offline import TABLE_HEADER, arguments, logged_trials, open_run, paired_row, table_row
 
 from excavrl.experiments.evaluate import _trial_key, checkpoint_spec, eval_seeds, evaluate_cells
-from excavrl.experiments.reproduce import Pipeline, _run_train_job, preset
+from excavrl.experiments.reproduce import _run_train_job
 from excavrl.experiments.stats import cell_stats, paired_difference
 from excavrl.learning.checkpoint import latest_checkpoint
 from excavrl.learning.iql import dataset_reward_scale
@@ -55,14 +55,9 @@ def main() -> None:
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         ap.error(f"unknown variant(s) {', '.join(unknown)}; valid: {', '.join(VARIANTS)}")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    pipe = Pipeline(preset(args.preset), Path(args.run), workers=args.workers)
+    out, pipe, z = open_run(args)
     c = pipe.cfg
-    pipe.data()
-    pipe.encoders()
     log = out / "trials.jsonl"
-    z = {t: pipe._z_demo(t) for t in c.training_terrains + c.held_out_terrains}
 
     def folder(variant: str, seed: int) -> Path:
         return pipe.out / "ablations" / "reward_scale" / variant / f"seed{seed}"
