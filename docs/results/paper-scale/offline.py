@@ -70,6 +70,14 @@ def logged_trials(log: Path) -> dict[str, dict]:
     return {key: {k: v for k, v in row.items() if k != "task_key"} for key, row in read_log(log).items()}
 
 
+def cell_trials(logged: dict[str, dict], cell: tuple, trials: int) -> list[dict]:
+    """The logged trials of one cell (terrain, policy spec, training seed) on the first `trials`
+    evaluation seeds, in seed order, each marked with its training seed."""
+    terrain, spec, train_seed = cell
+    return [{**logged[key], "train_seed": train_seed} for seed in eval_seeds(trials)
+            if (key := _trial_key((terrain, spec, seed))) in logged]
+
+
 def arguments(doc: str) -> argparse.ArgumentParser:
     """The command line this script and online.py share: RUN OUT and how to run."""
     ap = argparse.ArgumentParser(description=doc.splitlines()[0])
@@ -113,8 +121,7 @@ def main() -> None:
     # A few trials first, then the rest: a run cut short leaves every cell with some trials.
     if args.summarize:
         logged = logged_trials(out / "trials.jsonl")
-        trials = {k: [{**logged[key], "train_seed": sp[2]} for seed in eval_seeds(args.trials)
-                      if (key := _trial_key((sp[0], sp[1], seed))) in logged] for k, sp in cells.items()}
+        trials = {k: cell_trials(logged, cell, args.trials) for k, cell in cells.items()}
     else:
         for n in sorted({min(3, args.trials), args.trials}):
             trials = evaluate_cells(cells, eval_seeds(n), args.workers, f"evaluate {n} trials per cell",

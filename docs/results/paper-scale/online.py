@@ -36,9 +36,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from offline import TABLE_HEADER, arguments, demo_stats, logged_trials, open_run, paired_row, table_row
+from offline import TABLE_HEADER, arguments, cell_trials, demo_stats, logged_trials, open_run, paired_row, table_row
 
-from excavrl.experiments.evaluate import _trial_key, checkpoint_spec, eval_seeds, evaluate_cells
+from excavrl.experiments.evaluate import checkpoint_spec, eval_seeds, evaluate_cells
 from excavrl.experiments.reproduce import _run_finetune_job, _run_train_job
 from excavrl.experiments.stats import cell_stats, paired_difference
 from excavrl.learning.checkpoint import latest_checkpoint
@@ -112,9 +112,8 @@ def main() -> None:
         wanted.update(cells(method, ready))
     logged = logged_trials(log)
     table: dict = {t: {} for t in all_terrains}
-    for (t, m, s), spec in wanted.items():
-        trials = [{**logged[key], "train_seed": s} for seed in eval_seeds(args.trials)
-                  if (key := _trial_key((spec[0], spec[1], seed))) in logged]
+    for (t, m, _), spec in wanted.items():
+        trials = cell_trials(logged, spec, args.trials)
         if trials:
             table[t].setdefault(m, []).extend(trials)
     for t, row in json.loads(Path(args.per_terrain).read_text()).items():

@@ -27,9 +27,9 @@ import dataclasses
 import json
 from pathlib import Path
 
-from offline import TABLE_HEADER, arguments, logged_trials, open_run, paired_row, table_row
+from offline import TABLE_HEADER, arguments, cell_trials, logged_trials, open_run, paired_row, table_row
 
-from excavrl.experiments.evaluate import _trial_key, checkpoint_spec, eval_seeds, evaluate_cells
+from excavrl.experiments.evaluate import checkpoint_spec, eval_seeds, evaluate_cells
 from excavrl.experiments.reproduce import _run_train_job
 from excavrl.experiments.stats import cell_stats, paired_difference
 from excavrl.learning.checkpoint import latest_checkpoint
@@ -98,10 +98,8 @@ def main() -> None:
         summary["variants"][v] = {"kind": kind, "reward_scaling": scaling,
                                   "reward_scale": dataset_reward_scale(eps, scaling),
                                   "reference_reward_scale": dataset_reward_scale(eps, "trajectory_range")}
-        for (t, _, s), spec in cells(v).items():
-            trials = [{**logged[key], "train_seed": s} for seed in eval_seeds(args.trials)
-                      if (key := _trial_key((spec[0], spec[1], seed))) in logged]
-            table.setdefault(t, {}).setdefault(v, []).extend(trials)
+        for (t, _, _), spec in cells(v).items():
+            table.setdefault(t, {}).setdefault(v, []).extend(cell_trials(logged, spec, args.trials))
         for t in terrains_of(v):
             mine = table[t][v]
             for method, trials in ((v, mine), (ref, reference.get(t, {}).get(ref, [])),
