@@ -20,7 +20,8 @@ in between).
 
 Rewards are scaled as the reference does for locomotion, r * 1000 / (max trajectory
 return - min trajectory return), with the scale of the offline dataset kept for
-fine-tuning. A truncated episode bootstraps (mask 1); a terminated one does not.
+fine-tuning (`reward_scaling` offers the same range without jammed episodes, or 1).
+A truncated episode bootstraps (mask 1); a terminated one does not.
 
 Actor learning rate: cosine decay to 0 over the offline steps (optax's
 cosine_decay_schedule: lr_k = lr_0 (1 + cos(pi min(k, K) / K)) / 2, not periodic), the
@@ -90,8 +91,7 @@ class IQLConfig:
             "batch_size": (self.batch_size >= 1, ">= 1"),
             "steps": (self.steps >= 0, ">= 0"),
             "actor_schedule": (self.actor_schedule in ("cosine", "constant"), "'cosine' or 'constant'"),
-            "reward_scaling": (self.reward_scaling in REWARD_SCALINGS,
-                               "'trajectory_range', 'unjammed_range' or 'none'"),
+            "reward_scaling": (self.reward_scaling in REWARD_SCALINGS, " or ".join(map(repr, REWARD_SCALINGS))),
             "adam": (self.adam in ("fused", "foreach", "for-loop"), "'fused', 'foreach' or 'for-loop'"),
             "compile": (isinstance(self.compile, bool), "True or False"),
             "seed": (self.seed >= 0, ">= 0"),
