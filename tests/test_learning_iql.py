@@ -260,6 +260,25 @@ def test_flop_count_of_reference_exceeds_agent_by_one_target_pass():
     assert extra == 2 * 2 * 256 * (30 * 256 + 256 * 256 + 256)
 
 
+def test_matmul_list_counts_the_agent_update_and_scales_with_stacked_agents():
+    from excavrl.learning.bench import update_matmuls
+
+    one = update_matmuls("agent")
+    # forward of one 2 x 256 MLP with a 22-wide input, batch 256: three matmuls
+    assert (1, 256, 22, 256) in one and (1, 256, 256, 256) in one
+    assert update_flops("agent") == 582_615_040  # 0.583 GFLOP, the number bench-train JSONs report
+    four = update_matmuls("agent", agents=4)
+    assert [(m // 4, r, k, c) for m, r, k, c in four] == one
+
+
+def test_matmul_ceiling_and_parallel_jobs_measure_positive_rates():
+    from excavrl.learning.bench import matmul_ceiling, parallel_jobs
+
+    assert matmul_ceiling(1, windows=1, updates=5) > 0
+    rates = parallel_jobs(2, agents=1, seconds=0.3)
+    assert len(rates) == 2 and all(r > 0 for r in rates)
+
+
 # --- learning rates ---------------------------------------------------------------------------
 
 def test_actor_lr_cosine_decays_to_zero_and_finetuning_is_constant():
@@ -328,10 +347,10 @@ def test_iql_recovers_the_better_action_where_bc_copies_the_average():
 
 
 def test_bench_train_returns_rates_and_flops_without_printing(capsys):
-    from excavrl.learning.bench import bench_train
+    from excavrl.learning.bench import bench_train, summary_rows
 
     r = bench_train(threads=1, updates=20, repeats=1, stacked=(2,), compile=False,
-                    only=("eager", "agent_fused_adam", "stacked_2"))
+                    only=("eager", "agent_fused_adam", "stacked_2"), processes=0)
     assert capsys.readouterr().out == ""
     assert r["threads"] == 1 and torch.get_num_threads() == 1 and r["matmul_peak_gflops"] > 0
     assert set(r["variants"]) == {"eager", "agent_fused_adam", "stacked_2"}
@@ -339,3 +358,8 @@ def test_bench_train_returns_rates_and_flops_without_printing(capsys):
     assert v["updates_per_s"] > 0 and 0 < v["fraction_of_peak"] < 1.5 and v["exact"]
     assert v["gflop_per_update"] == pytest.approx(update_flops("agent_fused_adam") / 1e9)
     assert r["variants"]["stacked_2"]["agents_per_update"] == 2
+    assert set(r["matmul_ceiling"]) == {"agent", "stacked_2"} and "parallel_jobs" not in r
+    names = [name for name, _, _ in summary_rows(r)]
+    assert names == ["eager", "agent_fused_adam", "stacked_2", "matmul ceiling, agent", "matmul ceiling, stacked_2"]
+    assert r["goal"]["updates_per_s"] == 250
+    assert r["goal"]["met_by"] == [n for n, rate, _ in summary_rows(r) if rate >= 250]

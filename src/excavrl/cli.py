@@ -563,10 +563,19 @@ def bench_train_cmd(
     json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
 ) -> None:
     """IQL gradient updates per second (batch 256) and GFLOP/s against this machine's matmul peak."""
-    from .learning import bench_train
+    from .learning.bench import bench_train, summary_rows
 
     report = bench_train(threads=threads)
-    console.print_json(json.dumps(report, default=str))
+    table = Table(title=f"bench train ({threads} threads, batch 256; matmul peak "
+                        f"{report['matmul_peak_gflops']:.0f} GFLOP/s)")
+    for c in ("variant", "agent-updates/s", "how"):
+        table.add_column(c)
+    for name, rate, how in summary_rows(report):
+        table.add_row(name, f"{rate:.1f}", how)
+    console.print(table)
+    goal = report["goal"]
+    console.print(f"goal >= {goal['updates_per_s']} updates/s: "
+                  + (f"met by {', '.join(goal['met_by'])}" if goal["met_by"] else "not met by any variant"))
     _write_report(json_path, report)
 
 

@@ -30,6 +30,11 @@ windows interleaved with the others; the best window is reported (the least dist
 by other processes) with the median beside it, and the rate per CPU-second of this
 process (with one thread, nearly independent of other processes taking turns on the
 cores). The load average before and after is in the result.
+
+Two bounds frame the numbers: `matmul_ceiling`, the rate if an update were only its
+matmuls (no same-math float32 update on torch's matmuls is faster), and
+`parallel_jobs`, one one-thread job per core at once, the layout the pipeline trains in
+(the machine's agent-updates/s, summed over the jobs).
 """
 
 from __future__ import annotations
@@ -64,6 +69,7 @@ from .normalization import Normalizer
 from .transitions import ReplayBuffer, Transitions
 
 OBS_DIM, ACT_DIM, BATCH = 22, 8, 256
+GOAL_UPDATES_PER_S = 250  # issue 4: twice the 120-150 updates/s of a plain eager update on 2 cores
 
 
 class ReferenceIQL:
@@ -192,27 +198,39 @@ class StackedIQL:
 
 # --- FLOPs ----------------------------------------------------------------------------------
 
-def mlp_matmul_flops(dims: list[int], rows: int, backward: bool) -> int:
-    """Matmul FLOPs of one MLP pass over `rows` inputs (and its backward, without the first input grad)."""
-    flops = 0
+Matmul = tuple[int, int, int, int]  # (members, rows, inner, cols): (members, rows, inner) @ (members, inner, cols)
+
+
+def mlp_matmuls(dims: list[int], rows: int, backward: bool, members: int = 1) -> list[Matmul]:
+    """The matmuls of one MLP pass over `rows` inputs: forward, then the weight gradient and
+    the input gradient of every layer but the first (the inputs need no gradient)."""
+    out = []
     for i, (d_in, d_out) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
-        f = 2 * rows * d_in * d_out
-        flops += f
+        out.append((members, rows, d_in, d_out))
         if backward:
-            flops += f + (f if i > 0 else 0)
-    return flops
+            out.append((members, d_in, rows, d_out))
+            if i > 0:
+                out.append((members, rows, d_out, d_in))
+    return out
+
+
+def update_matmuls(variant: str, hidden=(256, 256), b: int = BATCH, o: int = OBS_DIM, a: int = ACT_DIM,
+                   agents: int = 1) -> list[Matmul]:
+    """Every matmul of one update of `agents` agents (stacked as batched matmuls)."""
+    v, pi, q = [o, *hidden, 1], [o, *hidden, a], [o + a, *hidden, 1]
+    mm = mlp_matmuls(q, b, False, 2 * agents)  # target Qs for V
+    mm += mlp_matmuls(v, b, True, agents)  # V
+    mm += mlp_matmuls(pi, b, True, agents)  # actor
+    mm += mlp_matmuls(q, b, True, 2 * agents)  # Qs
+    mm += mlp_matmuls(v, 2 * b, False, agents)  # V(s) for the advantages, V(s') for the backup
+    if variant.startswith("eager"):
+        mm += mlp_matmuls(q, b, False, 2 * agents)  # the target Qs evaluated again for the actor
+    return mm
 
 
 def update_flops(variant: str, hidden=(256, 256), b: int = BATCH, o: int = OBS_DIM, a: int = ACT_DIM) -> int:
-    v, pi, q = [o, *hidden, 1], [o, *hidden, a], [o + a, *hidden, 1]
-    f = 2 * mlp_matmul_flops(q, b, False)  # target Qs for V
-    f += mlp_matmul_flops(v, b, True)  # V
-    f += mlp_matmul_flops(pi, b, True)  # actor
-    f += 2 * mlp_matmul_flops(q, b, True)  # Qs
-    f += mlp_matmul_flops(v, 2 * b, False)  # V(s) for the advantages, V(s') for the backup
-    if variant.startswith("eager"):
-        f += 2 * mlp_matmul_flops(q, b, False)  # the target Qs evaluated again for the actor
-    return f
+    """Matmul FLOPs of one agent's update (2 per multiply-add)."""
+    return sum(2 * m * r * k * c for m, r, k, c in update_matmuls(variant, hidden, b, o, a))
 
 
 def matmul_peak_gflops(n: int = 2048, reps: int = 3) -> float:
@@ -225,6 +243,27 @@ def matmul_peak_gflops(n: int = 2048, reps: int = 3) -> float:
         x @ y
         best = max(best, 2 * n**3 / (time.perf_counter() - t) / 1e9)
     return best
+
+
+def matmul_ceiling(agents: int = 1, windows: int = 5, updates: int = 40) -> float:
+    """Agent-updates/s if an update were nothing but its matmuls (`update_matmuls`, the
+    exact shapes, torch float32 with the current thread count; best window).
+
+    No same-math float32 implementation built on torch's matmuls updates faster: the
+    elementwise work, the optimiser and the dispatch only add to this time.
+    """
+    ops = []
+    for m, r, k, c in update_matmuls("agent", agents=agents):
+        x, y = torch.randn(m, r, k), torch.randn(m, k, c)
+        ops.append((x[0], y[0], torch.empty(r, c)) if m == 1 else (x, y, torch.empty(m, r, c)))
+
+    def step() -> None:
+        for x, y, out in ops:
+            torch.matmul(x, y, out=out)
+
+    for _ in range(5):
+        step()
+    return agents * max(_time(step, max(5, updates // agents))[0] for _ in range(windows))
 
 
 # --- the benchmark ----------------------------------------------------------------------------
@@ -252,6 +291,56 @@ def _time(step: Callable[[], None], updates: int) -> tuple[float, float]:
     return updates / (time.perf_counter() - w), updates / max(time.process_time() - c, 1e-9)
 
 
+def _stacked_step(buffer: ReplayBuffer, agents: int, seed: int) -> Callable[[], None]:
+    """One `StackedIQL` update of `agents` agents, each on its own batch."""
+    ens = StackedIQL(agents, OBS_DIM, ACT_DIM, IQLConfig(seed=seed))
+
+    def step() -> None:
+        idx = torch.randint(len(buffer), (agents * BATCH,), generator=buffer.generator)
+        b = buffer.split(buffer.data.index_select(0, idx))
+        ens.update(*(x.reshape(agents, BATCH, *x.shape[1:]) for x in b))
+
+    return step
+
+
+def _job_rate(agents: int, seconds: float, seed: int, barrier, results) -> None:
+    """A one-thread job of the parallel layout: agent-updates/s over `seconds`, started with the others."""
+    torch.set_num_threads(1)
+    buffer = _buffer(seed)
+    if agents == 1:
+        agent = _agent("fused", seed)
+
+        def step() -> None:
+            agent.update(buffer.sample(BATCH))
+    else:
+        step = _stacked_step(buffer, agents, seed)
+    for _ in range(10):
+        step()
+    barrier.wait()
+    t, n = time.perf_counter(), 0
+    while time.perf_counter() - t < seconds:
+        step()
+        n += 1
+    results.put(agents * n / (time.perf_counter() - t))
+
+
+def parallel_jobs(processes: int, agents: int = 1, seconds: float = 8.0, seed: int = 0) -> list[float]:
+    """Agent-updates/s of each of `processes` one-thread jobs running at once (the layout the
+    pipeline uses for its trainings: one job per core), `agents` stacked per job."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    barrier, results = ctx.Barrier(processes), ctx.Queue()
+    jobs = [ctx.Process(target=_job_rate, args=(agents, seconds, seed + i, barrier, results))
+            for i in range(processes)]
+    for job in jobs:
+        job.start()
+    rates = [results.get(timeout=120 + 4 * seconds) for _ in jobs]
+    for job in jobs:
+        job.join()
+    return sorted(rates)
+
+
 class _Bf16Matmul:
     """Float32 matmuls computed from bfloat16-rounded inputs (AMX), for the enclosed steps only."""
 
@@ -268,15 +357,49 @@ class _Bf16Matmul:
 
 
 def bench_train(threads: int = 2, updates: int = 200, repeats: int = 5, stacked: tuple[int, ...] = (4, 8),
-                compile: bool = True, seed: int = 0, only: tuple[str, ...] | None = None) -> dict:
+                compile: bool = True, seed: int = 0, only: tuple[str, ...] | None = None,
+                processes: int | None = None, job_seconds: float = 8.0) -> dict:
     """Measure every variant; returns a dict (prints nothing). Restores the thread count after.
 
     `updates` per timing window, `repeats` windows per variant (interleaved), E in
     `stacked` for the several-agents-per-update variant, `compile` adds torch.compile
-    (10-90 s of compilation on 2 cores), `only` keeps just the named variants.
+    (10-90 s of compilation on 2 cores), `only` keeps just the named variants. Then the
+    matmul ceiling of one agent and of each stack, and `processes` one-thread jobs at once
+    for `job_seconds` (default one per core; 0 skips them), single agents and the first stack.
     """
     with torch_threads(threads):
-        return _bench_train(threads, updates, repeats, stacked, compile, seed, only)
+        report = _bench_train(threads, updates, repeats, stacked, compile, seed, only)
+        report["matmul_ceiling"] = {"agent": matmul_ceiling(1), **{f"stacked_{e}": matmul_ceiling(e) for e in stacked}}
+    processes = (os.cpu_count() or 1) if processes is None else processes
+    if processes > 0:
+        layouts = {"agent_fused_adam": 1, **({f"stacked_{stacked[0]}": stacked[0]} if stacked else {})}
+        report["parallel_jobs"] = {"processes": processes, "threads_each": 1, "seconds": job_seconds}
+        for name, agents in layouts.items():
+            rates = parallel_jobs(processes, agents, job_seconds, seed)
+            report["parallel_jobs"][name] = {"updates_per_s": sum(rates), "per_job": rates}
+    report["load_average_after"] = list(os.getloadavg())
+    rows = summary_rows(report)
+    report["goal"] = {"updates_per_s": GOAL_UPDATES_PER_S,
+                      "met_by": [name for name, rate, _ in rows if rate >= GOAL_UPDATES_PER_S]}
+    return report
+
+
+def summary_rows(report: dict) -> list[tuple[str, float, str]]:
+    """(what, agent-updates/s, how) for every measured rate of a `bench_train` report, in its order."""
+    rows = []
+    for name, v in report["variants"].items():
+        how = f"{v['fraction_of_peak']:.0%} of peak"
+        if v["agents_per_update"] > 1:
+            how += f", {v['agents_per_update']} agents per update"
+        rows.append((name, v["updates_per_s"], how if v["exact"] else how + ", not the same math"))
+    for name, rate in report.get("matmul_ceiling", {}).items():
+        rows.append((f"matmul ceiling, {name}", rate, "its matmuls alone"))
+    jobs = report.get("parallel_jobs")
+    if jobs:
+        for name, v in jobs.items():
+            if isinstance(v, dict):
+                rows.append((f"{jobs['processes']} one-thread jobs, {name}", v["updates_per_s"], "summed over jobs"))
+    return rows
 
 
 def _bench_train(threads: int, updates: int, repeats: int, stacked: tuple[int, ...], compile: bool, seed: int,
@@ -311,14 +434,7 @@ def _bench_train(threads: int, updates: int, repeats: int, stacked: tuple[int, .
     agent = _agent("fused", seed)
     steps["agent_bf16_matmul"] = _Bf16Matmul(lambda: agent.update(buffer.sample(BATCH)))
     for e in stacked:
-        ens = StackedIQL(e, OBS_DIM, ACT_DIM, IQLConfig(seed=seed))
-
-        def stacked_step(ens=ens, e=e) -> None:
-            idx = torch.randint(len(buffer), (e * BATCH,), generator=buffer.generator)
-            b = buffer.split(buffer.data.index_select(0, idx))
-            ens.update(*(x.reshape(e, BATCH, *x.shape[1:]) for x in b))
-
-        steps[f"stacked_{e}"] = stacked_step
+        steps[f"stacked_{e}"] = _stacked_step(buffer, e, seed)
         agents_per_step[f"stacked_{e}"] = e
     if only is not None:
         unknown = sorted(set(only) - set(steps))
