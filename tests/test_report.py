@@ -485,6 +485,7 @@ def test_malformed_values_are_named():
         (lambda r: r.__setitem__("z_demo", {"points": [[1.0], [2.0]], "terrains": ["sand", "sand"],
                                             "probe_accuracy": None, "products_probe_accuracy": "high"}),
          "'z_demo.products_probe_accuracy' must be number|null"),
+        (lambda r: r.__setitem__("resumed_stages", ["policies", 3]), "'resumed_stages[1]' must be str"),
     ]
     for mutate, message in cases:
         results = copy.deepcopy(good)
@@ -510,3 +511,7 @@ def test_wall_time_total_counts_each_stage_once_and_shows_steal():
     assert rows["total (stages before the report)"].startswith("31.0 s")  # not the sum of the totals too
     assert "25% of CPU time stolen" in rows["data"] and "stolen" not in rows["train"]
     assert "total" not in rows and rows["peak RSS"] == "not measured"
+    assert "resumed" not in rows["data"] + rows["total (stages before the report)"]
+    rows = dict(_wall_rows({**results, "resumed_stages": ["train"]}))
+    assert "resumed" in rows["train"] and "resumed" not in rows["data"]
+    assert "1 stage(s) resumed" in rows["total (stages before the report)"]

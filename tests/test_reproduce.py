@@ -30,6 +30,24 @@ def test_stage_runs_once_per_input_hash_and_clears_other_outputs(tmp_path):
     assert not (tmp_path / "demo" / "stale.txt").exists()  # never mixed with outputs of other inputs
 
 
+def test_a_stage_that_keeps_an_interrupted_runs_work_says_it_resumed(tmp_path):
+    log = []
+    pipe = _pipe(tmp_path, log)
+
+    def interrupted(folder):
+        (folder / "job0.json").write_text("finished before the kill")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        pipe._stage("demo", {"a": 1}, interrupted)
+    record = pipe._stage("demo", {"a": 1}, lambda folder: {})
+    assert record["resumed"] is True and pipe.resumed["demo"] and "stage demo: resuming" in log
+    assert json.loads((tmp_path / "stages" / "demo.json").read_text())["resumed"] is True
+    assert pipe._stage("fresh", {"a": 1}, lambda folder: {})["resumed"] is False
+    pipe._stage("demo", {"a": 2}, lambda folder: {})  # other inputs: the old work is cleared, not resumed
+    assert pipe.resumed["demo"] is False
+
+
 def test_a_run_folder_of_another_preset_is_refused_untouched(tmp_path):
     held = json.dumps({"config": PRESETS["quick"].to_dict(), "versions": {}})
     (tmp_path / "config.json").write_text(held)

@@ -27,7 +27,8 @@ required, extra keys allowed and ignored):
                  "products_probe_accuracy": float|null,  # optional: from products of products_k demos
                  "products_k": int|null} | null,         # (what the policy sees)
       "filmstrips": {terrain: {method: path}},    # PNGs relative to out_dir (vertical_downward, iql)
-      "wall_time_s": {stage: float},
+      "wall_time_s": {stage: float},          # this run's time per stage
+      "resumed_stages": [str, ...],           # optional: stages that kept an earlier run's finished work
       "peak_rss_MB": float|null
     }
 
@@ -184,6 +185,8 @@ def validate_results(results: object, source: str = RESULTS_FILE) -> dict:
             c.fail(f"'filmstrips.{terrain}' must be dict (method -> path), got {type(by_method).__name__}")
         c.mapping(by_method, f"filmstrips.{terrain}", "str")
     c.mapping(c.get(results, "wall_time_s", "", "dict"), "wall_time_s", "number")
+    if "resumed_stages" in results:  # optional: results of earlier runs lack it
+        c.items(c.get(results, "resumed_stages", "", "list"), "resumed_stages", "str")
     c.get(results, "peak_rss_MB", "", "number|null")
     return results
 
@@ -444,9 +447,15 @@ def _wall_rows(results: dict) -> list[tuple[str, str]]:
         f = (share.get(stage) or {}).get("steal_fraction")
         return "" if f is None else f"; {f:.0%} of CPU time stolen by the host"
 
-    rows = [(stage, f"{s:.1f} s ({s / 60:.1f} min){stolen(stage)}") for stage, s in stages.items()]
+    resumed = set(results.get("resumed_stages") or ())
+
+    def kept(stage: str) -> str:
+        return "; resumed: the work an earlier run finished is kept and not counted" if stage in resumed else ""
+
+    rows = [(stage, f"{s:.1f} s ({s / 60:.1f} min){stolen(stage)}{kept(stage)}") for stage, s in stages.items()]
     total = wall.get("total_before_report", sum(stages.values()))
-    rows.append(("total (stages before the report)", f"{total:.1f} s ({total / 60:.1f} min)"))
+    note = f"; {len(resumed & set(stages))} stage(s) resumed, their earlier work not counted" if resumed else ""
+    rows.append(("total (stages before the report)", f"{total:.1f} s ({total / 60:.1f} min){note}"))
     rss = results["peak_rss_MB"]
     rows.append(("peak RSS", "not measured" if rss is None else f"{rss:.0f} MB"))
     return rows

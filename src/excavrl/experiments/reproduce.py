@@ -134,6 +134,7 @@ class Pipeline:
     wall: dict = field(default_factory=dict)
     hashes: dict = field(default_factory=dict)
     cpu_share: dict = field(default_factory=dict)  # per stage: CPU time the hypervisor stole while it ran
+    resumed: dict = field(default_factory=dict)  # per stage: it found work of an earlier, interrupted run
 
     # --------------------------------------------------------------- stage bookkeeping
     def _stage(self, name: str, key: dict, fn, folder_key: dict | None = None) -> dict:
@@ -153,19 +154,25 @@ class Pipeline:
                 self.log(f"stage {name}: up to date (inputs {h}), skipped")
                 self.wall[name] = record.get("wall_s", 0.0)
                 self.cpu_share[name] = record.get("cpu_share")
+                self.resumed[name] = record.get("resumed", False)
                 return record
             self.log(f"stage {name}: its inputs changed, running it again")
             marker.unlink()
         if folder.exists() and (folder / ".inputs").exists() and (folder / ".inputs").read_text() != fh:
             shutil.rmtree(folder)  # outputs of other settings: never mix them with these
+        # Its own outputs from an interrupted run are kept (checkpoints, finished jobs, logged
+        # trials): then wall_s is this run's time only, and the record says so.
+        resumed = folder.exists() and any(p.name != ".inputs" for p in folder.iterdir())
         folder.mkdir(parents=True, exist_ok=True)
         (folder / ".inputs").write_text(fh)
-        self.log(f"stage {name}: running")
+        self.log(f"stage {name}: {'resuming' if resumed else 'running'}")
         t0, share = time.perf_counter(), CPUShare()
         outputs = fn(folder)
-        record = {"hash": h, "wall_s": time.perf_counter() - t0, "cpu_share": share.result(), "outputs": outputs}
+        record = {"hash": h, "wall_s": time.perf_counter() - t0, "cpu_share": share.result(), "resumed": resumed,
+                  "outputs": outputs}
         self.wall[name] = record["wall_s"]
         self.cpu_share[name] = record["cpu_share"]
+        self.resumed[name] = resumed
         write_json_atomic(marker, record)
         return record
 
@@ -396,6 +403,7 @@ class Pipeline:
             "filmstrips": films.get("filmstrips", {}),
             "wall_time_s": dict(self.wall),
             "cpu_share_by_stage": dict(self.cpu_share),
+            "resumed_stages": sorted(name for name, r in self.resumed.items() if r),
             "peak_rss_MB": _peak_rss_mb(),
             "stage_hashes": dict(self.hashes),
         }
