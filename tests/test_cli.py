@@ -175,3 +175,19 @@ def test_bench_sim_reports_wall_and_cpu_realtime_factors(tmp_path):
     assert row["sim_seconds"] > 1.0 and row["peak_rss_MB"] > 0
     # One simulation thread: its CPU time cannot exceed its wall time (up to timer granularity).
     assert row["realtime_factor_cpu"] >= 0.95 * row["realtime_factor"] > 0
+
+
+def test_reproduce_on_a_full_disk_says_what_to_do(tmp_path, monkeypatch):
+    import errno
+
+    from excavrl.experiments.reproduce import Pipeline
+
+    def full(self):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "evaluate" / "trials.jsonl"))
+
+    monkeypatch.setattr(Pipeline, "run", full)
+    result = runner.invoke(app, ["reproduce", "--preset", "tiny", "--out", str(tmp_path)])
+    assert result.exit_code == 2
+    text = " ".join(result.output.split())
+    assert "No space left on device" in text and "is full: free some space" in text and "kept" in text
+

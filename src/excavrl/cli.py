@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 
@@ -391,7 +392,12 @@ def reproduce(
     pipe = Pipeline(cfg, Path(out), workers or default_workers(), log=console.print)
     try:
         report = pipe.run()
-    except (ValueError, OSError) as exc:
+    except OSError as exc:
+        if exc.errno == errno.ENOSPC:
+            _fail(f"{exc}. The disk holding {out} is full: free some space, then run the same command "
+                  "again; the finished stages and jobs are kept, and nothing half-written is read back.")
+        _fail(exc)
+    except ValueError as exc:
         _fail(exc)
     table = Table(title=f"claims ({preset} preset)")
     for c in ("claim", "measured", "verdict"):
