@@ -515,3 +515,7 @@ def test_wall_time_total_counts_each_stage_once_and_shows_steal():
     rows = dict(_wall_rows({**results, "resumed_stages": ["train"]}))
     assert "resumed" in rows["train"] and "resumed" not in rows["data"]
     assert "1 stage(s) resumed" in rows["total (stages before the report)"]
+    rows = dict(_wall_rows({**results, "skipped_stages": ["data", "train"], "resumed_stages": ["train"]}))
+    total = rows["total (stages before the report)"]
+    assert total.startswith("30.0 s") and "this run: 31.0 s" in total  # a rerun's own seconds would say ~0
+    assert "earlier run" in rows["data"] and "it had resumed" in rows["train"]

@@ -44,6 +44,9 @@ def test_a_stage_that_keeps_an_interrupted_runs_work_says_it_resumed(tmp_path):
     assert record["resumed"] is True and pipe.resumed["demo"] and "stage demo: resuming" in log
     assert json.loads((tmp_path / "stages" / "demo.json").read_text())["resumed"] is True
     assert pipe._stage("fresh", {"a": 1}, lambda folder: {})["resumed"] is False
+    assert pipe.skipped == set()
+    pipe._stage("demo", {"a": 1}, lambda folder: {})
+    assert pipe.skipped == {"demo"} and pipe.resumed["demo"]  # done before: its record still says it resumed
     pipe._stage("demo", {"a": 2}, lambda folder: {})  # other inputs: the old work is cleared, not resumed
     assert pipe.resumed["demo"] is False
 
@@ -91,6 +94,7 @@ def test_tiny_pipeline_end_to_end_resumes_after_an_interruption(tmp_path):
         assert any(f"stage {stage}: up to date" in m for m in log2), stage
     assert any("stage evaluate: running" in m for m in log2)
     results = json.loads((tmp_path / "results.json").read_text())
+    assert results["skipped_stages"] == ["data", "encoders", "finetune", "policies"]
     assert set(results["cells"]) == {"sand", "wood_blocks"}
     assert results["cells"]["sand"]["iql"]["n"] == 1 and "general_finetuned" in results["cells"]["wood_blocks"]
     # Every method of a terrain, the demonstrators included, runs on the same evaluation seeds (paired).

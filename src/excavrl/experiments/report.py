@@ -29,6 +29,7 @@ required, extra keys allowed and ignored):
       "filmstrips": {terrain: {method: path}},    # PNGs relative to out_dir (vertical_downward, iql)
       "wall_time_s": {stage: float},          # this run's time per stage
       "resumed_stages": [str, ...],           # optional: stages that kept an earlier run's finished work
+      "skipped_stages": [str, ...],           # optional: stages an earlier run had done (wall_time_s is its)
       "peak_rss_MB": float|null
     }
 
@@ -185,8 +186,9 @@ def validate_results(results: object, source: str = RESULTS_FILE) -> dict:
             c.fail(f"'filmstrips.{terrain}' must be dict (method -> path), got {type(by_method).__name__}")
         c.mapping(by_method, f"filmstrips.{terrain}", "str")
     c.mapping(c.get(results, "wall_time_s", "", "dict"), "wall_time_s", "number")
-    if "resumed_stages" in results:  # optional: results of earlier runs lack it
-        c.items(c.get(results, "resumed_stages", "", "list"), "resumed_stages", "str")
+    for key in ("resumed_stages", "skipped_stages"):  # optional: results of earlier runs lack them
+        if key in results:
+            c.items(c.get(results, key, "", "list"), key, "str")
     c.get(results, "peak_rss_MB", "", "number|null")
     return results
 
@@ -447,14 +449,22 @@ def _wall_rows(results: dict) -> list[tuple[str, str]]:
         f = (share.get(stage) or {}).get("steal_fraction")
         return "" if f is None else f"; {f:.0%} of CPU time stolen by the host"
 
-    resumed = set(results.get("resumed_stages") or ())
+    resumed, skipped = set(results.get("resumed_stages") or ()), set(results.get("skipped_stages") or ())
 
-    def kept(stage: str) -> str:
+    def origin(stage: str) -> str:
+        if stage in skipped:
+            return "; done by an earlier run, its time as recorded then" + ("; it had resumed" if stage in resumed
+                                                                              else "")
         return "; resumed: the work an earlier run finished is kept and not counted" if stage in resumed else ""
 
-    rows = [(stage, f"{s:.1f} s ({s / 60:.1f} min){stolen(stage)}{kept(stage)}") for stage, s in stages.items()]
+    rows = [(stage, f"{s:.1f} s ({s / 60:.1f} min){stolen(stage)}{origin(stage)}") for stage, s in stages.items()]
     total = wall.get("total_before_report", sum(stages.values()))
-    note = f"; {len(resumed & set(stages))} stage(s) resumed, their earlier work not counted" if resumed else ""
+    if skipped & set(stages):  # this run's total would leave out the skipped stages
+        total, note = sum(stages.values()), f"; the stages' records summed (this run: {total:.1f} s)"
+    else:
+        note = ""
+    if resumed & set(stages):
+        note += f"; {len(resumed & set(stages))} stage(s) resumed, their earlier work not counted"
     rows.append(("total (stages before the report)", f"{total:.1f} s ({total / 60:.1f} min){note}"))
     rss = results["peak_rss_MB"]
     rows.append(("peak RSS", "not measured" if rss is None else f"{rss:.0f} MB"))

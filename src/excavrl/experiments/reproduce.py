@@ -135,6 +135,7 @@ class Pipeline:
     hashes: dict = field(default_factory=dict)
     cpu_share: dict = field(default_factory=dict)  # per stage: CPU time the hypervisor stole while it ran
     resumed: dict = field(default_factory=dict)  # per stage: it found work of an earlier, interrupted run
+    skipped: set = field(default_factory=set)  # stages already done by an earlier run (their wall_s is its)
 
     # --------------------------------------------------------------- stage bookkeeping
     def _stage(self, name: str, key: dict, fn, folder_key: dict | None = None) -> dict:
@@ -155,6 +156,7 @@ class Pipeline:
                 self.wall[name] = record.get("wall_s", 0.0)
                 self.cpu_share[name] = record.get("cpu_share")
                 self.resumed[name] = record.get("resumed", False)
+                self.skipped.add(name)
                 return record
             self.log(f"stage {name}: its inputs changed, running it again")
             marker.unlink()
@@ -404,6 +406,7 @@ class Pipeline:
             "wall_time_s": dict(self.wall),
             "cpu_share_by_stage": dict(self.cpu_share),
             "resumed_stages": sorted(name for name, r in self.resumed.items() if r),
+            "skipped_stages": sorted(self.skipped),
             "peak_rss_MB": _peak_rss_mb(),
             "stage_hashes": dict(self.hashes),
         }
