@@ -47,6 +47,7 @@ def test_a_stage_that_keeps_an_interrupted_runs_work_says_it_resumed(tmp_path):
     assert pipe.skipped == set()
     pipe._stage("demo", {"a": 1}, lambda folder: {})
     assert pipe.skipped == {"demo"} and pipe.resumed["demo"]  # done before: its record still says it resumed
+    assert record["peak_rss_MB"] > 10 and pipe.peak_rss["demo"] == record["peak_rss_MB"]  # kept for the report
     pipe._stage("demo", {"a": 2}, lambda folder: {})  # other inputs: the old work is cleared, not resumed
     assert pipe.resumed["demo"] is False
 

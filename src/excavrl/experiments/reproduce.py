@@ -136,6 +136,7 @@ class Pipeline:
     cpu_share: dict = field(default_factory=dict)  # per stage: CPU time the hypervisor stole while it ran
     resumed: dict = field(default_factory=dict)  # per stage: it found work of an earlier, interrupted run
     skipped: set = field(default_factory=set)  # stages already done by an earlier run (their wall_s is its)
+    peak_rss: dict = field(default_factory=dict)  # per stage: the largest process's RSS up to its end, MB
 
     # --------------------------------------------------------------- stage bookkeeping
     def _stage(self, name: str, key: dict, fn, folder_key: dict | None = None) -> dict:
@@ -157,6 +158,7 @@ class Pipeline:
                 self.cpu_share[name] = record.get("cpu_share")
                 self.resumed[name] = record.get("resumed", False)
                 self.skipped.add(name)
+                self.peak_rss[name] = record.get("peak_rss_MB")
                 return record
             self.log(f"stage {name}: its inputs changed, running it again")
             marker.unlink()
@@ -171,7 +173,8 @@ class Pipeline:
         t0, share = time.perf_counter(), CPUShare()
         outputs = fn(folder)
         record = {"hash": h, "wall_s": time.perf_counter() - t0, "cpu_share": share.result(), "resumed": resumed,
-                  "outputs": outputs}
+                  "peak_rss_MB": _peak_rss_mb(), "outputs": outputs}
+        self.peak_rss[name] = record["peak_rss_MB"]
         self.wall[name] = record["wall_s"]
         self.cpu_share[name] = record["cpu_share"]
         self.resumed[name] = resumed
@@ -407,7 +410,8 @@ class Pipeline:
             "cpu_share_by_stage": dict(self.cpu_share),
             "resumed_stages": sorted(name for name, r in self.resumed.items() if r),
             "skipped_stages": sorted(self.skipped),
-            "peak_rss_MB": _peak_rss_mb(),
+            # A rerun that skips stages measures only itself: the stages' records keep theirs.
+            "peak_rss_MB": max([_peak_rss_mb(), *(v for v in self.peak_rss.values() if v is not None)]),
             "stage_hashes": dict(self.hashes),
         }
         write_json_atomic(self.out / "results.json", results)
@@ -586,6 +590,7 @@ def _demonstrator_versions() -> dict:
 
 
 def _peak_rss_mb() -> float:
+    """The largest RSS of this process or any finished child (the pool's workers), MB."""
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     return max(own, kids) / 1024.0
