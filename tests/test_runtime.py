@@ -33,3 +33,19 @@ def test_write_atomic_leaves_no_partial_file_on_error(tmp_path):
     with pytest.raises(TypeError):
         write_atomic(target, 12345)  # neither str nor bytes: fails before the rename
     assert target.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["a.json"]
+
+
+def test_tree_memory_counts_a_grandchild_that_getrusage_would_miss():
+    import subprocess
+    import sys
+
+    from excavrl.runtime.provenance import TreeMemory, _tree_rss_bytes
+
+    grandchild = "import time; b = b'x' * (150 * 2**20); time.sleep(1.5)"  # 150 MB written, so resident
+    child = f"import subprocess, sys; subprocess.run([sys.executable, '-c', {grandchild!r}], check=True)"
+    before = _tree_rss_bytes() / 2**20
+    memory = TreeMemory(interval_s=0.1)
+    subprocess.run([sys.executable, "-c", child], check=True)
+    peak = memory.stop()
+    assert peak - before > 120, (before, peak)
+    assert memory.stop() == peak  # stopping twice keeps the peak

@@ -28,7 +28,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import resource
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -37,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from ..runtime.parallel import default_workers, run_tasks, torch_threads
-from ..runtime.provenance import CPUShare, versions, write_json_atomic
+from ..runtime.provenance import CPUShare, TreeMemory, versions, write_json_atomic
 from ..terrains import get_terrain
 
 METHODS = ("vertical_downward", "demos_scripted", "demos_teleop", "bc", "iql", "iql_finetuned", "general",
@@ -136,7 +135,7 @@ class Pipeline:
     cpu_share: dict = field(default_factory=dict)  # per stage: CPU time the hypervisor stole while it ran
     resumed: dict = field(default_factory=dict)  # per stage: it found work of an earlier, interrupted run
     skipped: set = field(default_factory=set)  # stages already done by an earlier run (their wall_s is its)
-    peak_rss: dict = field(default_factory=dict)  # per stage: the largest process's RSS up to its end, MB
+    peak_rss: dict = field(default_factory=dict)  # per stage: the run's processes' summed RSS at its peak, MB
 
     # --------------------------------------------------------------- stage bookkeeping
     def _stage(self, name: str, key: dict, fn, folder_key: dict | None = None) -> dict:
@@ -170,10 +169,13 @@ class Pipeline:
         folder.mkdir(parents=True, exist_ok=True)
         (folder / ".inputs").write_text(fh)
         self.log(f"stage {name}: {'resuming' if resumed else 'running'}")
-        t0, share = time.perf_counter(), CPUShare()
-        outputs = fn(folder)
+        t0, share, memory = time.perf_counter(), CPUShare(), TreeMemory()
+        try:
+            outputs = fn(folder)
+        finally:
+            peak_mb = memory.stop()
         record = {"hash": h, "wall_s": time.perf_counter() - t0, "cpu_share": share.result(), "resumed": resumed,
-                  "peak_rss_MB": _peak_rss_mb(), "outputs": outputs}
+                  "peak_rss_MB": peak_mb, "outputs": outputs}
         self.peak_rss[name] = record["peak_rss_MB"]
         self.wall[name] = record["wall_s"]
         self.cpu_share[name] = record["cpu_share"]
@@ -410,8 +412,9 @@ class Pipeline:
             "cpu_share_by_stage": dict(self.cpu_share),
             "resumed_stages": sorted(name for name, r in self.resumed.items() if r),
             "skipped_stages": sorted(self.skipped),
-            # A rerun that skips stages measures only itself: the stages' records keep theirs.
-            "peak_rss_MB": max([_peak_rss_mb(), *(v for v in self.peak_rss.values() if v is not None)]),
+            # From the stages' records, so a rerun that skips stages still reports theirs; None when
+            # a stage has none (recorded by an older version, or no /proc).
+            "peak_rss_MB": None if None in self.peak_rss.values() else max(self.peak_rss.values(), default=None),
             "stage_hashes": dict(self.hashes),
         }
         write_json_atomic(self.out / "results.json", results)
@@ -587,13 +590,6 @@ def _demonstrator_versions() -> dict:
     from ..data.collect import make_source_policy
 
     return {src: make_source_policy(src).version for src in ("scripted", "teleop")}
-
-
-def _peak_rss_mb() -> float:
-    """The largest RSS of this process or any finished child (the pool's workers), MB."""
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return max(own, kids) / 1024.0
 
 
 def _jsonable(obj):

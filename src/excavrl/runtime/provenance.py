@@ -6,6 +6,7 @@ import json
 import os
 import platform
 import subprocess
+import threading
 import uuid
 from importlib import metadata
 from pathlib import Path
@@ -57,6 +58,63 @@ def _cpu_ticks() -> list[int] | None:
     if not fields or fields[0] != "cpu" or len(fields) < 9:
         return None
     return [int(x) for x in fields[1:9]]
+
+
+class TreeMemory:
+    """Peak memory of this process and all its descendants together (resident, MB).
+
+    The pipeline's workers are grandchildren (forkserver), which `getrusage` does not see,
+    and several run at once: their RSS is summed. A daemon thread samples `/proc` every
+    `interval_s`; `stop()` returns the peak, or None where `/proc` is not available.
+    """
+
+    def __init__(self, interval_s: float = 0.5):
+        self.peak_bytes = _tree_rss_bytes()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sample, args=(interval_s,), daemon=True)
+        self._thread.start()
+
+    def _sample(self, interval_s: float) -> None:
+        while not self._stop.wait(interval_s):
+            now = _tree_rss_bytes()
+            if now is not None:
+                self.peak_bytes = max(self.peak_bytes or 0, now)
+
+    def stop(self) -> float | None:
+        self._stop.set()
+        self._thread.join()
+        now = _tree_rss_bytes()
+        if now is not None:
+            self.peak_bytes = max(self.peak_bytes or 0, now)
+        return None if self.peak_bytes is None else self.peak_bytes / 2**20
+
+
+def _tree_rss_bytes(root: int | None = None) -> int | None:
+    """Summed resident memory of `root` (default: this process) and its descendants, from /proc."""
+    root = os.getpid() if root is None else root
+    parents, rss = {}, {}
+    try:
+        pids = [int(d) for d in os.listdir("/proc") if d.isdigit()]
+    except OSError:
+        return None
+    page = os.sysconf("SC_PAGE_SIZE")
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                stat = f.read()
+            with open(f"/proc/{pid}/statm") as f:
+                rss[pid] = int(f.read().split()[1]) * page
+        except (OSError, IndexError, ValueError):
+            continue  # it ended meanwhile
+        parents[pid] = int(stat[stat.rindex(")") + 2:].split()[1])  # the name may hold spaces and ')'
+    if root not in rss:
+        return None
+    tree, frontier = {root}, [root]
+    while frontier:
+        kids = [pid for pid, ppid in parents.items() if ppid in frontier and pid not in tree]
+        tree.update(kids)
+        frontier = kids
+    return sum(rss[pid] for pid in tree)
 
 
 def write_atomic(path: str | Path, data: str | bytes, fsync: bool = False) -> Path:
