@@ -510,7 +510,7 @@ def test_wall_time_total_counts_each_stage_once_and_shows_steal():
     rows = dict(_wall_rows(results))
     assert rows["total (stages before the report)"].startswith("31.0 s")  # not the sum of the totals too
     assert "25% of CPU time stolen" in rows["data"] and "stolen" not in rows["train"]
-    assert "total" not in rows and rows["peak memory (the run's processes together, RSS)"] == "not measured"
+    assert "total" not in rows and rows["peak memory (the run's processes together, PSS)"] == "not measured"
     assert "resumed" not in rows["data"] + rows["total (stages before the report)"]
     rows = dict(_wall_rows({**results, "resumed_stages": ["train"]}))
     assert "resumed" in rows["train"] and "resumed" not in rows["data"]

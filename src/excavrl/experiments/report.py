@@ -30,7 +30,7 @@ required, extra keys allowed and ignored):
       "wall_time_s": {stage: float},          # this run's time per stage
       "resumed_stages": [str, ...],           # optional: stages that kept an earlier run's finished work
       "skipped_stages": [str, ...],           # optional: stages an earlier run had done (wall_time_s is its)
-      "peak_rss_MB": float|null               # the run's processes (pipeline and workers) together, MB
+      "peak_rss_MB": float|null               # the run's processes (pipeline and workers) together, PSS, MB
     }
 
 Numbers must be finite; forces and durations >= 0. Missing *inputs* (an empty
@@ -467,7 +467,7 @@ def _wall_rows(results: dict) -> list[tuple[str, str]]:
         note += f"; {len(resumed & set(stages))} stage(s) resumed, their earlier work not counted"
     rows.append(("total (stages before the report)", f"{total:.1f} s ({total / 60:.1f} min){note}"))
     rss = results["peak_rss_MB"]
-    rows.append(("peak memory (the run's processes together, RSS)", "not measured" if rss is None else f"{rss:.0f} MB"))
+    rows.append(("peak memory (the run's processes together, PSS)", "not measured" if rss is None else f"{rss:.0f} MB"))
     return rows
 
 

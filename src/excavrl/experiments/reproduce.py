@@ -135,7 +135,7 @@ class Pipeline:
     cpu_share: dict = field(default_factory=dict)  # per stage: CPU time the hypervisor stole while it ran
     resumed: dict = field(default_factory=dict)  # per stage: it found work of an earlier, interrupted run
     skipped: set = field(default_factory=set)  # stages already done by an earlier run (their wall_s is its)
-    peak_rss: dict = field(default_factory=dict)  # per stage: the run's processes' summed RSS at its peak, MB
+    peak_rss: dict = field(default_factory=dict)  # per stage: the run's processes together at their peak (PSS), MB
 
     # --------------------------------------------------------------- stage bookkeeping
     def _stage(self, name: str, key: dict, fn, folder_key: dict | None = None) -> dict:

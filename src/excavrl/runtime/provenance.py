@@ -61,10 +61,12 @@ def _cpu_ticks() -> list[int] | None:
 
 
 class TreeMemory:
-    """Peak memory of this process and all its descendants together (resident, MB).
+    """Peak memory of this process and all its descendants together (MB).
 
     The pipeline's workers are grandchildren (forkserver), which `getrusage` does not see,
-    and several run at once: their RSS is summed. A daemon thread samples `/proc` every
+    and several run at once. Each process counts its proportional set size (PSS: a page
+    shared by n processes counts 1/n, so forked workers' shared pages are not counted
+    twice; RSS where the kernel gives no PSS). A daemon thread samples `/proc` every
     `interval_s`; `stop()` returns the peak, or None where `/proc` is not available.
     """
 
@@ -90,7 +92,7 @@ class TreeMemory:
 
 
 def _tree_rss_bytes(root: int | None = None) -> int | None:
-    """Summed resident memory of `root` (default: this process) and its descendants, from /proc."""
+    """Summed memory (PSS, else RSS) of `root` (default: this process) and its descendants, from /proc."""
     root = os.getpid() if root is None else root
     parents, rss = {}, {}
     try:
@@ -114,7 +116,18 @@ def _tree_rss_bytes(root: int | None = None) -> int | None:
         kids = [pid for pid, ppid in parents.items() if ppid in frontier and pid not in tree]
         tree.update(kids)
         frontier = kids
-    return sum(rss[pid] for pid in tree)
+    return sum(_pss_bytes(pid) or rss[pid] for pid in tree)
+
+
+def _pss_bytes(pid: int) -> int | None:
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as f:
+            for line in f:
+                if line.startswith("Pss:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
 
 
 def write_atomic(path: str | Path, data: str | bytes, fsync: bool = False) -> Path:
