@@ -41,15 +41,15 @@ def test_a_stage_that_keeps_an_interrupted_runs_work_says_it_resumed(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         pipe._stage("demo", {"a": 1}, interrupted)
     record = pipe._stage("demo", {"a": 1}, lambda folder: {})
-    assert record["resumed"] is True and pipe.resumed["demo"] and "stage demo: resuming" in log
+    assert record["resumed"] is True and pipe.records["demo"]["resumed"] and "stage demo: resuming" in log
     assert json.loads((tmp_path / "stages" / "demo.json").read_text())["resumed"] is True
     assert pipe._stage("fresh", {"a": 1}, lambda folder: {})["resumed"] is False
     assert pipe.skipped == set()
     pipe._stage("demo", {"a": 1}, lambda folder: {})
-    assert pipe.skipped == {"demo"} and pipe.resumed["demo"]  # done before: its record still says it resumed
-    assert record["peak_rss_MB"] > 10 and pipe.peak_rss["demo"] == record["peak_rss_MB"]  # kept for the report
+    assert pipe.skipped == {"demo"} and pipe.records["demo"]["resumed"]  # done before: its record says it resumed
+    assert record["peak_rss_MB"] > 10 and pipe.records["demo"]["peak_rss_MB"] == record["peak_rss_MB"]  # for the report
     pipe._stage("demo", {"a": 2}, lambda folder: {})  # other inputs: the old work is cleared, not resumed
-    assert pipe.resumed["demo"] is False
+    assert pipe.records["demo"]["resumed"] is False
 
 
 def test_a_run_folder_of_another_preset_is_refused_untouched(tmp_path):

@@ -130,12 +130,10 @@ class Pipeline:
     out: Path
     workers: int = field(default_factory=default_workers)
     log: callable = print
-    wall: dict = field(default_factory=dict)
+    wall: dict = field(default_factory=dict)  # this run's totals (the stages' own times are in `records`)
     hashes: dict = field(default_factory=dict)
-    cpu_share: dict = field(default_factory=dict)  # per stage: CPU time the hypervisor stole while it ran
-    resumed: dict = field(default_factory=dict)  # per stage: it found work of an earlier, interrupted run
-    skipped: set = field(default_factory=set)  # stages already done by an earlier run (their wall_s is its)
-    peak_rss: dict = field(default_factory=dict)  # per stage: the run's processes together at their peak (PSS), MB
+    records: dict = field(default_factory=dict)  # per stage: its record (wall_s, cpu_share, resumed, peak_rss_MB)
+    skipped: set = field(default_factory=set)  # stages already done by an earlier run (their record is its)
 
     # --------------------------------------------------------------- stage bookkeeping
     def _stage(self, name: str, key: dict, fn, folder_key: dict | None = None) -> dict:
@@ -153,11 +151,8 @@ class Pipeline:
             record = json.loads(marker.read_text())
             if record.get("hash") == h:
                 self.log(f"stage {name}: up to date (inputs {h}), skipped")
-                self.wall[name] = record.get("wall_s", 0.0)
-                self.cpu_share[name] = record.get("cpu_share")
-                self.resumed[name] = record.get("resumed", False)
+                self.records[name] = record
                 self.skipped.add(name)
-                self.peak_rss[name] = record.get("peak_rss_MB")
                 return record
             self.log(f"stage {name}: its inputs changed, running it again")
             marker.unlink()
@@ -176,10 +171,7 @@ class Pipeline:
             peak_mb = memory.stop()
         record = {"hash": h, "wall_s": time.perf_counter() - t0, "cpu_share": share.result(), "resumed": resumed,
                   "peak_rss_MB": peak_mb, "outputs": outputs}
-        self.peak_rss[name] = record["peak_rss_MB"]
-        self.wall[name] = record["wall_s"]
-        self.cpu_share[name] = record["cpu_share"]
-        self.resumed[name] = resumed
+        self.records[name] = record
         write_json_atomic(marker, record)
         return record
 
@@ -408,13 +400,14 @@ class Pipeline:
             "z_demo": {"points": z_points, "terrains": z_terrains, "probe_accuracy": probe,
                        "products_probe_accuracy": products_probe, "products_k": products_k} if z_points else None,
             "filmstrips": films.get("filmstrips", {}),
-            "wall_time_s": dict(self.wall),
-            "cpu_share_by_stage": dict(self.cpu_share),
-            "resumed_stages": sorted(name for name, r in self.resumed.items() if r),
+            # From the stages' records, so a rerun that skips stages still reports theirs (older
+            # records lack some keys: no peak memory then, "not measured").
+            "wall_time_s": {**{n: r.get("wall_s", 0.0) for n, r in self.records.items()}, **self.wall},
+            "cpu_share_by_stage": {n: r.get("cpu_share") for n, r in self.records.items()},
+            "resumed_stages": sorted(n for n, r in self.records.items() if r.get("resumed")),
             "skipped_stages": sorted(self.skipped),
-            # From the stages' records, so a rerun that skips stages still reports theirs; None when
-            # a stage has none (recorded by an older version, or no /proc).
-            "peak_rss_MB": None if None in self.peak_rss.values() else max(self.peak_rss.values(), default=None),
+            "peak_rss_MB": None if any(r.get("peak_rss_MB") is None for r in self.records.values())
+            else max((r["peak_rss_MB"] for r in self.records.values()), default=None),
             "stage_hashes": dict(self.hashes),
         }
         write_json_atomic(self.out / "results.json", results)
