@@ -39,11 +39,11 @@ def test_tree_memory_counts_a_grandchild_that_getrusage_would_miss():
     import subprocess
     import sys
 
-    from excavrl.runtime.provenance import TreeMemory, _tree_rss_bytes
+    from excavrl.runtime.provenance import TreeMemory, _tree_memory_bytes
 
     grandchild = "import time; b = b'x' * (150 * 2**20); time.sleep(1.5)"  # 150 MB written, so resident
     child = f"import subprocess, sys; subprocess.run([sys.executable, '-c', {grandchild!r}], check=True)"
-    before = _tree_rss_bytes() / 2**20
+    before = _tree_memory_bytes() / 2**20
     memory = TreeMemory(interval_s=0.1)
     subprocess.run([sys.executable, "-c", child], check=True)
     peak = memory.stop()

@@ -67,56 +67,61 @@ class TreeMemory:
     and several run at once. Each process counts its proportional set size (PSS: a page
     shared by n processes counts 1/n, so forked workers' shared pages are not counted
     twice; RSS where the kernel gives no PSS). A daemon thread samples `/proc` every
-    `interval_s`; `stop()` returns the peak, or None where `/proc` is not available.
+    `interval_s` (0.5 s: a job holds its memory for seconds to minutes, and one sample costs
+    ~3 ms here); `stop()` returns the peak, or None where `/proc` is not available.
     """
 
     def __init__(self, interval_s: float = 0.5):
-        self.peak_bytes = _tree_rss_bytes()
+        self.peak_bytes = _tree_memory_bytes()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._sample, args=(interval_s,), daemon=True)
         self._thread.start()
 
     def _sample(self, interval_s: float) -> None:
         while not self._stop.wait(interval_s):
-            now = _tree_rss_bytes()
+            now = _tree_memory_bytes()
             if now is not None:
                 self.peak_bytes = max(self.peak_bytes or 0, now)
 
     def stop(self) -> float | None:
         self._stop.set()
         self._thread.join()
-        now = _tree_rss_bytes()
+        now = _tree_memory_bytes()
         if now is not None:
             self.peak_bytes = max(self.peak_bytes or 0, now)
         return None if self.peak_bytes is None else self.peak_bytes / 2**20
 
 
-def _tree_rss_bytes(root: int | None = None) -> int | None:
+def _tree_memory_bytes(root: int | None = None) -> int | None:
     """Summed memory (PSS, else RSS) of `root` (default: this process) and its descendants, from /proc."""
     root = os.getpid() if root is None else root
-    parents, rss = {}, {}
+    parents = {}
     try:
         pids = [int(d) for d in os.listdir("/proc") if d.isdigit()]
     except OSError:
         return None
-    page = os.sysconf("SC_PAGE_SIZE")
     for pid in pids:
         try:
             with open(f"/proc/{pid}/stat") as f:
                 stat = f.read()
-            with open(f"/proc/{pid}/statm") as f:
-                rss[pid] = int(f.read().split()[1]) * page
-        except (OSError, IndexError, ValueError):
+        except OSError:
             continue  # it ended meanwhile
         parents[pid] = int(stat[stat.rindex(")") + 2:].split()[1])  # the name may hold spaces and ')'
-    if root not in rss:
+    if root not in parents:
         return None
-    tree, frontier = {root}, [root]
+    tree, frontier = {root}, {root}
     while frontier:
-        kids = [pid for pid, ppid in parents.items() if ppid in frontier and pid not in tree]
-        tree.update(kids)
-        frontier = kids
-    return sum(_pss_bytes(pid) or rss[pid] for pid in tree)
+        frontier = {pid for pid, ppid in parents.items() if ppid in frontier} - tree
+        tree |= frontier
+    return sum(_pss_bytes(pid) or _rss_bytes(pid) for pid in tree)
+
+
+def _rss_bytes(pid: int) -> int:
+    try:
+        with open(f"/proc/{pid}/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0  # it ended meanwhile
 
 
 def _pss_bytes(pid: int) -> int | None:
