@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import copy
 import os
+import queue
 import statistics
 import time
 from collections.abc import Callable
@@ -335,7 +336,14 @@ def parallel_jobs(processes: int, agents: int = 1, seconds: float = 8.0, seed: i
             for i in range(processes)]
     for job in jobs:
         job.start()
-    rates = [results.get(timeout=120 + 4 * seconds) for _ in jobs]
+    try:
+        rates = [results.get(timeout=120 + 4 * seconds) for _ in jobs]
+    except queue.Empty:
+        for job in jobs:
+            job.terminate()
+        codes = [job.exitcode for job in jobs]
+        raise RuntimeError(f"parallel_jobs: a job gave no rate (exit codes {codes}); its traceback is above. "
+                           "Run the bench with processes=0 to skip this part.") from None
     for job in jobs:
         job.join()
     return sorted(rates)
