@@ -16,14 +16,21 @@ import numpy as np
 
 @dataclass(frozen=True)
 class ReflexConfig:
-    """Upper thresholds of the halt, per component of the external wrench at the wrist."""
+    """Upper thresholds of the halt, per component of the external wrench at the wrist.
 
-    force_x_N: float = 100.0  # 2.5x the largest sweep limit (40 N)
-    # 5 N above the largest penetrate limit (70 N): the level at which a straight plunge
-    # jams on the rigid terrains as the paper's does (>= 80% on 4 of 5; sand 18 of 20, as
-    # the paper's Table 2) while no scripted episode reaches it (docs/physics.md).
-    force_z_N: float = 75.0
-    moment_pitch_Nm: float = 100.0  # 1.4x the largest rotate limit (70 N m)
+    Decided from the robot's side, not from any outcome it produces: the halt protects
+    the arm, and a Cartesian reflex knows no "penetration axis", so both force components
+    share one threshold (the wrist is equally strong and senses alike in x and z). It lies
+    30 N (30 N m) above the largest limit of Table 1 on every axis (F_lim^x <= 40 N,
+    F_lim^z <= 70 N, M_lim^pitch <= 70 N m): a primitive working at its largest limit
+    reacts first, with room for the overshoot of its reaction. The plunge's jam rate and
+    every other outcome are measured at these values and reported as they come out
+    (docs/physics.md, 'Jamming reflex').
+    """
+
+    force_x_N: float = 100.0
+    force_z_N: float = 100.0
+    moment_pitch_Nm: float = 100.0
 
     def __post_init__(self) -> None:
         for name, floor in (("force_x_N", 40.0), ("force_z_N", 70.0), ("moment_pitch_Nm", 70.0)):
