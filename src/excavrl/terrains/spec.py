@@ -45,8 +45,8 @@ class TerrainSpec:
     size_range_m: tuple[float, float] = (0.0, 0.0)  # longest dimension of a simulated particle
     aspect_range: tuple[float, float] = (1.0, 1.0)  # middle / longest dimension
     flatness_range: tuple[float, float] = (1.0, 1.0)  # shortest / longest dimension
-    irregularity: float = 0.0  # hull only: 0 = round, 1 = strongly irregular vertex radii
-    hull_points: int = 10  # hull only: random points whose convex hull is the particle
+    irregularity: float = 0.0  # hull only: 0 = a box; corners chipped by up to this fraction per axis
+    hull_points: int = 8  # hull only: 8 corners (sharpest) + extra surface points (more facets)
     density_kg_m3: float = 2650.0  # solid density of one particle
     friction: float = 0.5  # Coulomb sliding friction coefficient, particle-particle
     # Rolling (and torsional) resistance (m: resisting torque / normal force), 0 = none. Coarse-grained
@@ -88,13 +88,15 @@ class TerrainSpec:
             _check_range("size_range_m", self.size_range_m, 0.004, 0.2)
             _check_range("aspect_range", self.aspect_range, 0.05, 1.0)
             _check_range("flatness_range", self.flatness_range, 0.05, 1.0)
-            if not 0.0 <= self.irregularity <= 1.0:
+            if not 0.0 <= self.irregularity <= 0.9:
                 raise ValueError(
-                    f"TerrainSpec.irregularity={self.irregularity} is invalid: expected 0..1."
+                    f"TerrainSpec.irregularity={self.irregularity} is invalid: expected 0..0.9 "
+                    "(0 = a box; 0.9 = corners chipped by up to 90% per axis)."
                 )
-            if not 6 <= self.hull_points <= 64:
+            if not 8 <= self.hull_points <= 64:
                 raise ValueError(
-                    f"TerrainSpec.hull_points={self.hull_points} is invalid: expected 6..64."
+                    f"TerrainSpec.hull_points={self.hull_points} is invalid: expected 8..64 "
+                    "(the 8 corners of a chipped block, plus facet points)."
                 )
             if not 50.0 <= self.density_kg_m3 <= 20000.0:
                 raise ValueError(
