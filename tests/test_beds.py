@@ -1,81 +1,101 @@
+import dataclasses
 import warnings
 
+import mujoco
 import numpy as np
 import pytest
 
-from excavrl.scene.beds import BedCacheError, bed_path, get_bed, load_bed
+from excavrl.scene import beds as beds_module
+from excavrl.scene.beds import BedCacheError, get_bed, get_strip, load_strip, strip_path
 from excavrl.scene.config import SceneConfig
 from excavrl.terrains import get_terrain
 
 CFG = SceneConfig()
+# Short beds in strips of two: a particle strip settles in seconds.
+SMALL = SceneConfig(tray_length_m=0.16, strip_beds=2)
 
 
-def test_continuum_bed_round_trips_through_the_cache(tmp_cache):
+def test_continuum_beds_are_reproducible_and_differ_between_indices():
     spec = get_terrain("sand")
     bed = get_bed(spec, CFG, 3)
-    path = bed_path(spec, CFG, 3)
-    assert path.exists() and path.parent == tmp_cache
-    again = load_bed(path, spec, CFG, 3)
+    again = get_bed(spec, CFG, 3)
     np.testing.assert_array_equal(again.surface_z_m, bed.surface_z_m)
     assert again.rft_scale == bed.rft_scale
-    assert get_bed(spec, CFG, 4).rft_scale != bed.rft_scale  # another seed, another bed
+    assert get_bed(spec, CFG, 4).rft_scale != bed.rft_scale
+    assert bed.surface_x_m[0] > -CFG.tray_length_m / 2 and bed.surface_x_m[-1] < CFG.tray_length_m / 2
 
 
-def test_settled_particle_bed_is_flat_inside_the_tray_and_reloads_identically(tmp_cache):
+def test_a_strip_settles_level_and_its_windows_are_disjoint_beds(tmp_cache):
     spec = get_terrain("wood_blocks")
-    bed = get_bed(spec, CFG, 0)
-    assert len(bed.pos) > 30
-    assert np.all(np.abs(bed.pos[:, 0]) < CFG.tray_length_m / 2)
-    assert np.all(bed.pos[:, 2] > 0)
-    assert bed.pos[:, 2].max() < CFG.fill_height_m + spec.size_range_m[1]
-    again = get_bed(spec, CFG, 0)
-    np.testing.assert_array_equal(again.pos, bed.pos)
-    np.testing.assert_array_equal(again.quat, bed.quat)
+    strip = get_strip(spec, SMALL, 0)
+    fill = SMALL.fill_height_m(spec.mean_size_m)
+    assert strip.fill_height_m == fill == pytest.approx(0.05 + 1.25 * spec.mean_size_m)
+    assert np.all(strip.pos[:, 2] > 0) and strip.pos[:, 2].max() < fill
+    assert abs(np.median(strip.surface_z_m) - fill) < spec.size_range_m[1]  # levelled, not heaped
+    a, b = get_bed(spec, SMALL, 0), get_bed(spec, SMALL, 1)
+    assert a.index == 0 and b.index == 1 and len(a.pos) > 10 and len(b.pos) > 10
+    for bed in (a, b):
+        assert np.all(np.abs(bed.pos[:, 0]) < SMALL.tray_length_m / 2)
+    # window k holds the strip's particles whose centres lie in its section: none in both
+    ca, cb = strip.window_center_m(0, SMALL), strip.window_center_m(1, SMALL)
+    in_a = np.abs(strip.pos[:, 0] - ca) < SMALL.tray_length_m / 2
+    in_b = np.abs(strip.pos[:, 0] - cb) < SMALL.tray_length_m / 2
+    assert not np.any(in_a & in_b) and in_a.sum() == len(a.pos) and in_b.sum() == len(b.pos)
+    np.testing.assert_allclose(a.pos + [ca, 0, 0], strip.pos[in_a])
+    # bed 2 is the next strip's first window: another settle, another arrangement
+    c = get_bed(spec, SMALL, 2)
+    assert strip_path(spec, SMALL, 1).exists()
+    assert not (len(c.pos) == len(a.pos) and np.allclose(c.pos, a.pos))
+    again = get_bed(spec, SMALL, 0)  # from the cache file
+    np.testing.assert_array_equal(again.pos, a.pos)
+    np.testing.assert_array_equal(again.quat, a.quat)
 
 
-def test_corrupt_cache_entry_is_detected_and_rebuilt(tmp_cache):
-    spec = get_terrain("sand")
-    bed = get_bed(spec, CFG, 1)
-    path = bed_path(spec, CFG, 1)
-    path.write_bytes(path.read_bytes()[:100])  # truncated file
+def test_corrupt_stale_and_tampered_strips_are_refused_and_rebuilt(tmp_cache):
+    spec = get_terrain("wood_blocks")
+    first = get_strip(spec, SMALL, 0)
+    path = strip_path(spec, SMALL, 0)
+    good = path.read_bytes()
+    path.write_bytes(good[:100])  # truncated file
     with pytest.raises(BedCacheError, match="unreadable"):
-        load_bed(path, spec, CFG, 1)
+        load_strip(path, spec, SMALL, 0)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        rebuilt = get_bed(spec, CFG, 1)
-    assert any("Rebuilding bed" in str(w.message) for w in caught)
-    np.testing.assert_array_equal(rebuilt.surface_z_m, bed.surface_z_m)
-    load_bed(path, spec, CFG, 1)  # the rebuilt file is valid again
-
-
-def test_stale_entry_for_another_seed_is_refused(tmp_cache):
-    spec = get_terrain("sand")
-    get_bed(spec, CFG, 2)
-    wrong = bed_path(spec, CFG, 5)
-    wrong.write_bytes(bed_path(spec, CFG, 2).read_bytes())
+        rebuilt = get_strip(spec, SMALL, 0)
+    assert any("Rebuilding bed strip" in str(w.message) for w in caught)
+    np.testing.assert_array_equal(rebuilt.pos, first.pos)  # settling is deterministic
+    load_strip(path, spec, SMALL, 0)  # the rebuilt file is valid again
+    wrong = strip_path(spec, SMALL, 5)
+    wrong.write_bytes(good)
     with pytest.raises(BedCacheError, match="stale"):
-        load_bed(wrong, spec, CFG, 5)
-
-
-def test_tampered_arrays_fail_the_checksum(tmp_cache):
-    spec = get_terrain("sand")
-    get_bed(spec, CFG, 6)
-    path = bed_path(spec, CFG, 6)
+        load_strip(wrong, spec, SMALL, 5)
     with np.load(path) as f:
         arrays = {k: f[k] for k in f.files}
-    arrays["surface_z_m"] = arrays["surface_z_m"] + 0.001
+    arrays["pos"] = arrays["pos"] + 0.001
     np.savez(path, **arrays)
     with pytest.raises(BedCacheError, match="checksum"):
-        load_bed(path, spec, CFG, 6)
+        load_strip(path, spec, SMALL, 0)
+
+
+def test_the_cache_key_names_the_mujoco_version_and_the_settled_bed_only(monkeypatch):
+    spec = get_terrain("wood_blocks")
+    path = strip_path(spec, CFG, 0)
+    assert strip_path(spec, dataclasses.replace(CFG, active_margin_sizes=2.0), 0) == path  # episode-only
+    assert strip_path(spec, dataclasses.replace(CFG, floor_clearance_sizes=2.0), 0) != path
+    monkeypatch.setattr(beds_module.mujoco, "__version__", "0.0.0")
+    assert strip_path(spec, CFG, 0) != path
+
+
+def test_bad_bed_indices_and_continua_get_clear_errors():
+    with pytest.raises(ValueError, match="numbered from 0"):
+        get_bed(get_terrain("wood_blocks"), CFG, -1)
+    with pytest.raises(ValueError, match="continuum"):
+        beds_module.settle_strip(get_terrain("sand"), CFG, 0)
 
 
 def test_rotational_inertia_scale_acts_in_episode_scenes_only_and_keeps_the_bed_key():
-    import dataclasses
-
-    import mujoco
-
     from excavrl.scene.bucket import ImpedanceGains
-    from excavrl.scene.builder import build_scene
+    from excavrl.scene.builder import ActiveZone, build_scene
     from excavrl.terrains.particles import sample_shapes
 
     scaled = dataclasses.replace(get_terrain("wood_blocks"), rotational_inertia_scale=3.0)
@@ -85,7 +105,8 @@ def test_rotational_inertia_scale_acts_in_episode_scenes_only_and_keeps_the_bed_
     pos = np.array([[-0.05, 0.0, 0.04], [0.0, 0.0, 0.04], [0.05, 0.0, 0.04]])
     quat = np.tile([1.0, 0.0, 0.0, 0.0], (3, 1))
     slab = cfg.slab_width_m(scaled.mean_size_m)
-    scene = build_scene(cfg, ImpedanceGains(), scaled, shapes, pos, quat, slab, active_center_x=0.0)
+    scene = build_scene(cfg, ImpedanceGains(), scaled, shapes, pos, quat, slab,
+                        active=ActiveZone(0.0, 0.1, 0.0, 0.1, 0.0))
     m = scene.model
     for i in range(3):
         b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"p{i}")
@@ -93,7 +114,7 @@ def test_rotational_inertia_scale_acts_in_episode_scenes_only_and_keeps_the_bed_
         np.testing.assert_allclose(m.dof_armature[adr:adr + 6], 2.0 * m.body_inertia[b].max())
     settling = build_scene(cfg, ImpedanceGains(), scaled, shapes, pos, quat, slab, with_bucket=False)
     assert settling.dof_armature.max() == 0.0  # inertia does not move a static equilibrium
-    assert bed_path(scaled, cfg, 0) == bed_path(plain, cfg, 0)
+    assert strip_path(scaled, cfg, 0) == strip_path(plain, cfg, 0)
     assert scaled.content_hash() != plain.content_hash()  # but it is other episode physics
     with pytest.raises(ValueError, match="rotational_inertia_scale"):
         dataclasses.replace(plain, rotational_inertia_scale=0.5)

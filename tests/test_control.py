@@ -7,8 +7,8 @@ from excavrl.control.wrench import WrenchEstimator, WrenchSensorConfig
 
 def test_reflex_fires_on_any_component_above_its_threshold():
     th = ReflexConfig().thresholds()
-    assert not reflex_triggered(np.array([99.0, -74.0, 99.0]), th)
-    assert reflex_triggered(np.array([0.0, -75.5, 0.0]), th)
+    assert not reflex_triggered(np.array([99.0, -99.0, 99.0]), th)
+    assert reflex_triggered(np.array([0.0, -100.5, 0.0]), th)
     assert reflex_triggered(np.array([100.5, 0.0, 0.0]), th)
     assert reflex_triggered(np.array([0.0, 0.0, 101.0]), th)
 
@@ -18,6 +18,18 @@ def test_reflex_fires_on_any_component_above_its_threshold():
 def test_reflex_thresholds_must_sit_above_table1_limits(field, value):
     with pytest.raises(ValueError, match="must exceed the primitives' largest limit"):
         ReflexConfig(**{field: value})
+
+
+def test_the_filtered_noise_does_not_depend_on_the_physics_step():
+    """The noise stds are per 1 kHz sample; a 500 Hz sample averages over twice the time
+    (std / sqrt(2)), so what the reflex and the policy see after the filter is the same."""
+    spreads = []
+    for dt in (0.001, 0.002):
+        est = WrenchEstimator(WrenchSensorConfig(), dt, np.random.default_rng(1))
+        values = np.array([est.update(np.zeros(3)).copy() for _ in range(int(20 / dt))])[1000:]
+        spreads.append(values[:, 1].std())
+        assert est.noise[1] == pytest.approx(WrenchSensorConfig().force_noise_std_N * np.sqrt(0.001 / dt))
+    assert spreads[1] == pytest.approx(spreads[0], rel=0.1)
 
 
 def test_wrench_estimate_is_filtered_and_unbiased():

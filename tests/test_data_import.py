@@ -71,8 +71,8 @@ def test_npz_import_recomputes_missing_rewards(tmp_path):
 
 def test_recomputed_rewards_match_the_env_formula_by_hand():
     cfg = PenetrationConfig()
-    # w1 (d_t - d_min)^2 + w2 ||thresholds||^2, thresholds (100 N, 75 N, 100 N m): 26.25
-    bound = 400 * (0.05 + 0.15) ** 2 + 0.0004 * (100.0**2 + 75.0**2 + 100.0**2)
+    # w1 (d_t - d_min)^2 + w2 ||thresholds||^2, thresholds (100 N, 100 N, 100 N m): 28
+    bound = 400 * (0.05 + 0.15) ** 2 + 0.0004 * (100.0**2 + 100.0**2 + 100.0**2)
     assert cfg.step_cost_bound() == pytest.approx(bound)
     depth = np.array([0.0, 0.01, 0.05])
     wrench = np.array([[0, 0, 0], [10.0, 20.0, 0.0], [120.0, 0.0, 0.0]])

@@ -86,7 +86,7 @@ def test_round_trip_is_exact_including_infos_and_metadata(tmp_path, terrain, sou
     assert meta["excavrl_terrains"] == [terrain] and meta["excavrl_sources"] == [source]
     assert store.terrain_specs(meta) == {terrain: get_terrain(terrain)}
     assert meta["excavrl_seeds"] == [0, 3, 11]
-    assert meta["excavrl_env_configs"][terrain]["reflex"] == {"force_x_N": 100.0, "force_z_N": 75.0,
+    assert meta["excavrl_env_configs"][terrain]["reflex"] == {"force_x_N": 100.0, "force_z_N": 100.0,
                                                              "moment_pitch_Nm": 100.0}
     assert meta["excavrl_observation_names"] == list(OBS_NAMES)
     assert meta["excavrl_info_fields"]["wrench"] == [3] and set(INFO_FIELDS) <= set(meta["excavrl_info_fields"])

@@ -74,7 +74,12 @@ def test_jamming_never_scores_better_than_not_jamming():
 def test_a_plunge_toward_the_rigid_bottom_jams():
     """Force builds behind a blocked bucket until the reflex halts it (how often a plunge
     to the 5 cm target jams is measured by `excavrl check-sim`, not asserted here)."""
-    cfg = PenetrationConfig(terrain="wood_blocks", target_depth_m=0.065)  # 5 mm above the bottom
+    from excavrl.scene.config import SceneConfig
+
+    # a bed whose rigid bottom lies 5 mm under the target (short beds: a quick settle)
+    shallow = SceneConfig(design_depth_m=0.06, floor_clearance_sizes=0.15, strip_beds=2)
+    cfg = PenetrationConfig(terrain="wood_blocks", target_depth_m=0.06, scene=shallow, training_beds=4,
+                            evaluation_beds=2)
     env = PenetrationEnv(terrain="wood_blocks", config=cfg)
     for seed in range(3):
         env.reset(seed=seed)
@@ -84,7 +89,7 @@ def test_a_plunge_toward_the_rigid_bottom_jams():
                 break
         assert info["jammed"] and not info["success"], seed
         assert info["max_contact_force_N"] > cfg.reflex.force_z_N
-        assert info["depth_m"] < 0.065
+        assert info["depth_m"] < 0.06
 
 
 def test_bad_inputs_get_clear_errors():
@@ -107,8 +112,8 @@ def test_config_is_frozen_and_records_its_values():
     cfg = PenetrationConfig(terrain="sand")
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.horizon_steps = 3
-    assert cfg.to_dict()["reflex"]["force_z_N"] == 75.0
-    assert cfg.substeps == 100
+    assert cfg.to_dict()["reflex"]["force_z_N"] == 100.0
+    assert cfg.substeps == round(0.1 / cfg.scene.timestep_s)
 
 
 def test_render_gives_a_picture_of_bucket_and_terrain():
@@ -129,6 +134,25 @@ def test_the_same_actions_give_different_outcomes_on_different_beds():
         forces = [env.step(DOWN)[4]["wrench"][1] for _ in range(10)]
         results.append(np.array(forces))
     assert not np.allclose(results[0], results[1], atol=1.0)
+
+
+def test_training_and_evaluation_beds_never_share_a_settled_strip():
+    cfg = PenetrationConfig(terrain="sand")
+    train, evaluation = set(cfg.bed_range("training")), set(cfg.bed_range("evaluation"))
+    assert len(train) >= 64 and len(evaluation) >= 64 and not train & evaluation
+    strip = cfg.scene.strip_beds
+    assert not {b // strip for b in train} & {b // strip for b in evaluation}
+    envs = {split: PenetrationEnv(terrain="sand", bed_split=split) for split in ("training", "evaluation")}
+    for split, env in envs.items():
+        used = {env.reset(seed=s)[1]["bed"] for s in (0, 1, 5, 63, 64, 5_000_000, 5_000_001)}
+        assert used <= set(cfg.bed_range(split)), split
+    # round robin: consecutive seeds take consecutive beds, so one settled strip serves several
+    assert [cfg.bed_for_seed(s) for s in range(3)] == [0, 1, 2]
+    assert cfg.bed_for_seed(5_000_000, "evaluation") == cfg.training_beds
+    with pytest.raises(ValueError, match="bed split"):
+        PenetrationEnv(terrain="sand", bed_split="test")
+    with pytest.raises(ValueError, match="multiple"):
+        PenetrationConfig(terrain="sand", training_beds=60)
 
 
 def test_reset_options_pick_the_bed_and_contact_point():

@@ -102,6 +102,17 @@ def test_tiny_pipeline_end_to_end_resumes_after_an_interruption(tmp_path):
     seeds = {m: [t["seed"] for t in cell["trials"]] for m, cell in results["cells"]["sand"].items()}
     assert {"vertical_downward", "demos_scripted", "demos_teleop", "bc", "iql"} <= set(seeds)
     assert len({tuple(v) for v in seeds.values()}) == 1, seeds
+    # No evaluation runs on a bed that made training data or fine-tuning episodes.
+    from excavrl.data.store import staged_episodes
+    from excavrl.envs import PenetrationConfig
+
+    cfg = PenetrationConfig()
+    evaluation_beds, training_beds = set(cfg.bed_range("evaluation")), set(cfg.bed_range("training"))
+    for terrain, cell in results["cells"].items():
+        for method, trials in cell.items():
+            assert {t["bed"] for t in trials["trials"]} <= evaluation_beds, (terrain, method)
+    demos = [ep for t in ("sand", "wood_blocks") for ep in staged_episodes(tmp_path / "data", t, "scripted")]
+    assert demos and {ep.meta["bed"] for ep in demos} <= training_beds
     for name in ("table2.csv", "table3.csv"):
         rows = list(csv.DictReader(open(tmp_path / name)))
         assert rows and "return_mean" in rows[0]

@@ -67,7 +67,7 @@ def test_sampled_shapes_respect_the_size_range(name):
     assert np.all(shapes.volume() > 0)
 
 
-def test_particle_top_matches_the_rotated_geometry():
+def test_world_half_extents_match_the_rotated_geometry():
     import mujoco
 
     rng = np.random.default_rng(3)
@@ -75,56 +75,71 @@ def test_particle_top_matches_the_rotated_geometry():
         shapes = sample_shapes(get_terrain(name), 20, rng)
         quat = rng.normal(size=(20, 4))
         quat /= np.linalg.norm(quat, axis=1, keepdims=True)
-        pos = rng.uniform(0, 0.05, size=(20, 3))
-        top = shapes.top_z(pos, quat)
+        half = shapes.world_half_extents(quat)
         for i in range(20):
             rot = np.zeros(9)
             mujoco.mju_quat2Mat(rot, quat[i])
-            rz = rot.reshape(3, 3)[2]
+            rot = rot.reshape(3, 3)
             if shapes.shape == "hull":
-                expect = (shapes.hull_vertices[i] @ rz).max()
+                expect = np.abs(shapes.hull_vertices[i] @ rot.T).max(axis=0)
             elif shapes.shape == "box":
                 corners = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T * shapes.size[i]
-                expect = (corners @ rz).max()
+                expect = np.abs(corners @ rot.T).max(axis=0)
             else:
                 r, h = shapes.size[i, :2]
-                expect = r + h * abs(rz[2])
-            assert top[i] == pytest.approx(pos[i, 2] + expect, abs=1e-12)
+                expect = r + h * np.abs(rot[:, 2])
+            np.testing.assert_allclose(half[i], expect, atol=1e-12)
 
 
-def test_bottom_particles_freeze_unless_they_poke_into_the_reach():
-    """Frozen: far from the reach, or centre low and top below the teeth's target plane."""
+@pytest.mark.parametrize("name,low,high", [("marble_chips", 0.55, 0.72), ("fragmented_rocks", 0.4, 0.58)])
+def test_chipped_block_hulls_span_their_box_and_fill_about_half_of_it(name, low, high):
+    """A crushed fragment fills about half its length x width x thickness box; the hull's
+    volume is MuJoCo's own (mass / density)."""
+    import mujoco
+
+    spec = get_terrain(name)
+    shapes = sample_shapes(spec, 64, np.random.default_rng(1))
+    np.testing.assert_allclose(np.ptp(shapes.hull_vertices, axis=1), 2 * shapes.size, rtol=1e-12)
+    mj = mujoco.MjSpec()
+    for i in range(64):
+        mj.add_mesh(name=f"h{i}", uservert=shapes.hull_vertices[i].ravel().tolist())
+        body = mj.worldbody.add_body(pos=(i, 0, 0))
+        body.add_freejoint()
+        body.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"h{i}", density=1000.0)
+    model = mj.compile()
+    fill = model.body_mass[1:] / 1000.0 / (8 * np.prod(shapes.size, axis=1))
+    assert low < fill.mean() < high
+
+
+def test_the_active_zone_freezes_what_the_bucket_cannot_reach():
+    """Dynamic: within the reach (plus margin); below the target plane, within the teeth's
+    reach (plus margin) as well. Everything else is static world geometry."""
     from excavrl.scene.bucket import ImpedanceGains
-    from excavrl.scene.builder import build_scene
+    from excavrl.scene.builder import ActiveZone, build_scene
     from excavrl.scene.config import SceneConfig
     from excavrl.terrains.particles import ParticleShapes
 
     spec = get_terrain("red_mulch")
-    size = np.tile([0.025, 0.01, 0.004], (4, 1))  # a 50 x 20 x 8 mm strip
-    shapes = ParticleShapes("box", size, None)
-    flat, tilted = [1, 0, 0, 0], [np.cos(0.6), 0, np.sin(0.6), 0]  # tilted 69 deg about y
-    pos = np.array([[0.0, 0, 0.006], [0.06, 0, 0.012], [0.0, 0, 0.04], [0.15, 0, 0.04]])
-    quat = np.array([flat, tilted, flat, flat], float)
-    top = shapes.top_z(pos, quat)
-    assert top[0] < 0.02 < top[1]
+    shapes = ParticleShapes("box", np.tile([0.025, 0.01, 0.004], (6, 1)), None)
+    pos = np.array([[0.0, 0, 0.06],    # near the surface, inside the reach: dynamic
+                    [-0.10, 0, 0.06],  # near the surface, inside the reach, behind the teeth: dynamic
+                    [0.14, 0, 0.06],   # beyond the reach: frozen
+                    [0.02, 0, 0.01],   # deep, under the teeth: dynamic
+                    [-0.10, 0, 0.01],  # deep, inside the reach but not the teeth's: frozen
+                    [-0.10, 0, 0.018]])  # its top (22 mm) pokes above the 20 mm plane: dynamic
+    quat = np.tile([1.0, 0, 0, 0], (6, 1))
     cfg = SceneConfig()
-    scene = build_scene(cfg, ImpedanceGains(), spec, shapes, pos, quat, cfg.slab_width_m(),
-                        active_center_x=0.0)
-    # flat low strip and far strip frozen; the tilted one pokes above 0.02 m and stays free
-    assert scene.n_dynamic_particles == 2
+    zone = ActiveZone(center_x=0.0, half_length_m=0.12, deep_center_x=0.03, deep_half_length_m=0.08,
+                      deep_below_z_m=0.02)
+    np.testing.assert_array_equal(zone.dynamic(shapes, pos, quat), [True, True, False, True, False, True])
+    scene = build_scene(cfg, ImpedanceGains(), spec, shapes, pos, quat, cfg.slab_width_m(), active=zone)
     names = {scene.model.body(i).name for i in range(scene.model.nbody)}
-    assert {"p1", "p2"} <= names and not {"p0", "p3"} & names
-    centre_only = dataclasses.replace(cfg, frozen_top_below_m=None)
-    scene = build_scene(centre_only, ImpedanceGains(), spec, shapes, pos, quat, cfg.slab_width_m(),
-                        active_center_x=0.0)
-    assert scene.n_dynamic_particles == 1
-    with pytest.raises(ValueError, match="frozen_top_below_m"):
-        SceneConfig(frozen_top_below_m=0.5)
+    assert scene.n_dynamic_particles == 4 and {"p0", "p1", "p3", "p5"} <= names and not {"p2", "p4"} & names
 
 
 def test_rolling_friction_gives_six_dimensional_contacts_and_keeps_old_hashes():
     from excavrl.scene.bucket import ImpedanceGains
-    from excavrl.scene.builder import build_scene
+    from excavrl.scene.builder import ActiveZone, build_scene
     from excavrl.scene.config import SceneConfig
 
     pea = get_terrain("pea_pebbles")
@@ -135,7 +150,7 @@ def test_rolling_friction_gives_six_dimensional_contacts_and_keeps_old_hashes():
     cfg = SceneConfig()
     for spec, condim in ((pea, 6), (dataclasses.replace(pea, rolling_friction_m=0.0), 3)):
         scene = build_scene(cfg, ImpedanceGains(), spec, shapes, pos, quat, cfg.slab_width_m(),
-                            active_center_x=0.0)
+                            active=ActiveZone(0.0, 0.1, 0.0, 0.1, 0.0))
         g = scene.model.geom("pg0")
         assert int(g.condim[0]) == condim
         if condim == 6:

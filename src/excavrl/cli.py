@@ -99,6 +99,18 @@ def check_sim_cmd(
         table.add_row(t, *[f"{row[c]:.3g}" if isinstance(row[c], float) else str(row[c])
                            for c in cols])
     console.print(table)
+    halts = Table(title="where the plunge halts (mm; 5th / 50th / 95th percentile)")
+    for c in ("terrain", "halt depth", "teeth to the rigid bottom at the halt", "bed under the target plane",
+              "median particle"):
+        halts.add_column(c)
+
+    def _mm(q):
+        return "-" if q is None else " / ".join(f"{1000 * v:.0f}" for v in q)
+
+    for t, row in report["terrains"].items():
+        halts.add_row(t, _mm(row["plunge_halt_depth_m_q05_50_95"]), _mm(row["plunge_halt_floor_distance_m_q05_50_95"]),
+                      _mm(row["target_floor_distance_m_q05_50_95"]), f"{1000 * row['median_particle_size_m']:.0f}")
+    console.print(halts)
     verdicts = Table(title="the testbed's acceptance targets")
     for c in ("target", "measured", "met"):
         verdicts.add_column(c)
@@ -115,15 +127,17 @@ def bench_sim_cmd(
     episodes: Annotated[int, typer.Option(help="Scripted episodes per terrain.")] = 3,
     terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all'.")] = "all",
     json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
+    compare: Annotated[str | None, typer.Option(
+        help="An earlier `bench sim --json` report (same machine): print its factors beside this run's.")] = None,
 ) -> None:
     """Real-time factor per terrain on one core, time split and peak memory."""
     from .experiments.bench_sim import bench_sim
 
     try:
         names = _terrain_list(terrain)
+        report = bench_sim(names, episodes, json_path, compare=compare)
     except ValueError as exc:
         _fail(exc)
-    report = bench_sim(names, episodes, json_path)
     table = Table(title="bench sim (one core)")
     cols = ["realtime_factor", "realtime_factor_cpu", "ms_per_physics_step", "mj_step_share", "collision_share",
             "solver_share", "mean_contacts", "dynamic_particles", "peak_rss_MB"]
@@ -132,6 +146,52 @@ def bench_sim_cmd(
         table.add_column(c.replace("_", " "))
     for t, row in report["terrains"].items():
         table.add_row(t, *["-" if row[c] is None else f"{row[c]:.3g}" for c in cols])
+    console.print(table)
+    if "compare" in report:
+        cmp = report["compare"]
+        ref_cpu = (cmp["reference_hardware"] or {}).get("cpu_model")
+        note = ("" if ref_cpu == report["hardware"]["cpu_model"] else
+                " (the reference does not name its hardware)" if ref_cpu is None else
+                f" (the reference ran on {ref_cpu}: the factors are not comparable)")
+        side = Table(title=f"real-time factor per CPU second: {escape(cmp['reference'])} against this run"
+                           + escape(note))
+        for c in ("terrain", "reference", "this run", "speedup"):
+            side.add_column(c)
+        for t, row in cmp["terrains"].items():
+            side.add_row(t, *["-" if row[k] is None else f"{row[k]:.3g}"
+                              for k in ("reference_realtime_factor_cpu", "realtime_factor_cpu", "speedup")])
+        console.print(side)
+    if json_path:
+        console.print(f"wrote {json_path}")
+
+
+@bench_app.command("beds")
+def bench_beds_cmd(
+    terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all' (particle terrains).")] = "all",
+    scene: Annotated[list[str] | None, typer.Option(
+        help="Override a scene field, FIELD=VALUE (repeatable), e.g. --scene timestep_s=0.001.")] = None,
+    still_seconds: Annotated[float, typer.Option(help="Seconds the settled bed is left alone.")] = 0.5,
+    json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
+) -> None:
+    """Settling cost per bed, and whether a settled bed stays at rest under the episode physics."""
+    from .experiments.bench_beds import bench_beds, parse_overrides
+
+    if not still_seconds > 0:
+        _fail(ValueError(f"--still-seconds={still_seconds} is invalid: it must be > 0."))
+    try:
+        report = bench_beds(_terrain_list(terrain), json_path, parse_overrides(scene), still_seconds)
+    except ValueError as exc:
+        _fail(exc)
+    table = Table(title=f"bench beds (still bed: {still_seconds:g} s untouched)")
+    for c in ("terrain", "settle CPU s / bed", "particles / bed", "fill mm", "surface std mm",
+              "linear speed mm/s q50/99/max", "angular rad/s q50/99/max", "drift mm q50/99/max"):
+        table.add_column(c)
+    for t, r in report["terrains"].items():
+        table.add_row(t, f"{r['settle_cpu_s_per_bed']:.1f}", f"{r['particles_per_bed']:.0f}",
+                      f"{1000 * r['fill_height_m']:.0f}", f"{1000 * r['surface_std_m']:.1f}",
+                      " / ".join(f"{1000 * v:.1f}" for v in r["linear_speed_m_s_q50_99_max"]),
+                      " / ".join(f"{v:.2f}" for v in r["angular_speed_rad_s_q50_99_max"]),
+                      " / ".join(f"{1000 * v:.1f}" for v in r["drift_m_q50_99_max"]))
     console.print(table)
     if json_path:
         console.print(f"wrote {json_path}")

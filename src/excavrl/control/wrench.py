@@ -15,11 +15,18 @@ from dataclasses import dataclass
 import numpy as np
 
 
+REFERENCE_RATE_S = 0.001  # the sample period the noise stds are given for (1 kHz)
+
+
 @dataclass(frozen=True)
 class WrenchSensorConfig:
     """Noise and filtering of the external wrench estimate."""
 
-    force_noise_std_N: float = 0.5  # per 1 kHz sample; Franka's estimate: a few N floor
+    # Per sample at 1 kHz (Franka's estimate: a few N floor). At another controller rate the
+    # per-sample std scales with sqrt(rate / 1 kHz) (a 500 Hz sample averages over twice
+    # the time): the noise density, and so the noise after the filter, stays the same
+    # whatever the physics step.
+    force_noise_std_N: float = 0.5
     moment_noise_std_Nm: float = 0.05
     filter_time_constant_s: float = 0.005  # first-order low-pass, ~32 Hz cut-off
 
@@ -41,8 +48,9 @@ class WrenchEstimator:
         self.rng = rng
         tau = cfg.filter_time_constant_s
         self.alpha = 1.0 if tau == 0 else dt / (tau + dt)
-        self.noise = np.array([cfg.force_noise_std_N, cfg.force_noise_std_N,
-                               cfg.moment_noise_std_Nm])
+        per_sample = np.sqrt(REFERENCE_RATE_S / dt)
+        self.noise = per_sample * np.array([cfg.force_noise_std_N, cfg.force_noise_std_N,
+                                            cfg.moment_noise_std_Nm])
         self.value = np.zeros(3)
 
     def reset(self, true_wrench: np.ndarray | None = None) -> None:

@@ -28,7 +28,10 @@ class PenetrationConfig:
     contact_threshold_N: float = 3.0  # the approach stops when ||F|| exceeds this
     approach_speed_m_s: float = 0.03  # slow descent before the episode starts
     contact_region_m: float = 0.10  # first contact x drawn uniformly over this extent
-    bed_pool_size: int = 8  # distinct settled beds per terrain (cached on disk)
+    # Distinct settled beds per terrain: beds 0.. train (data collection, fine-tuning),
+    # the next `evaluation_beds` evaluate; no evaluation runs on a bed that made training data.
+    training_beds: int = 64
+    evaluation_beds: int = 64
     # Workspace of the reference relative to the origin: the robot will not go further.
     workspace_x_m: float = 0.06
     workspace_up_m: float = 0.05
@@ -41,17 +44,24 @@ class PenetrationConfig:
     reflex: ReflexConfig = field(default_factory=ReflexConfig)
 
     def __post_init__(self) -> None:
-        get_terrain(self.terrain)  # raises with the list of valid ids
+        spec = get_terrain(self.terrain)  # raises with the list of valid ids
+        if spec.model == "particles" and spec.solref_timeconst_s < 2 * self.scene.timestep_s:
+            raise ValueError(
+                f"Terrain {spec.name!r}: solref_timeconst_s={spec.solref_timeconst_s} s is below two physics "
+                f"steps (scene.timestep_s={self.scene.timestep_s} s); MuJoCo would stiffen nothing and the "
+                "contacts can chatter. Use a time constant of at least 2 (better 3-4) physics steps."
+            )
         checks = {
             "agent_rate_hz": 0 < self.agent_rate_hz <= 100,
             "horizon_steps": 1 <= self.horizon_steps <= 10000,
-            "target_depth_m": 0 < self.target_depth_m <= 0.5 * self.scene.fill_height_m + 0.03,
+            "target_depth_m": 0 < self.target_depth_m <= self.scene.design_depth_m,
             "depth_weight": self.depth_weight >= 0,
             "force_weight": self.force_weight >= 0,
             "contact_threshold_N": 0 < self.contact_threshold_N < 40,
             "approach_speed_m_s": 0 < self.approach_speed_m_s <= 0.1,
             "contact_region_m": 0 <= self.contact_region_m <= 0.5 * self.scene.tray_length_m,
-            "bed_pool_size": 1 <= self.bed_pool_size <= 10000,
+            "training_beds": 1 <= self.training_beds <= 100000,
+            "evaluation_beds": 1 <= self.evaluation_beds <= 100000,
         }
         for name, ok in checks.items():
             if not ok:
@@ -59,12 +69,32 @@ class PenetrationConfig:
                     f"PenetrationConfig.{name}={getattr(self, name)!r} is out of range; "
                     "see the field's comment in excavrl/envs/config.py for valid values."
                 )
+        if self.training_beds % self.scene.strip_beds:
+            raise ValueError(
+                f"PenetrationConfig.training_beds={self.training_beds} is not a multiple of "
+                f"scene.strip_beds={self.scene.strip_beds}: evaluation beds would share a settled strip "
+                "with training beds. Choose a multiple."
+            )
         steps = 1.0 / (self.agent_rate_hz * self.scene.timestep_s)
         if abs(steps - round(steps)) > 1e-6:
             raise ValueError(
                 f"agent_rate_hz={self.agent_rate_hz} and timestep_s={self.scene.timestep_s} "
                 f"give {steps:.3f} physics steps per agent step; choose them so it is an integer."
             )
+
+    def bed_range(self, split: str) -> range:
+        """The bed indices of `split` ("training" or "evaluation")."""
+        if split == "training":
+            return range(self.training_beds)
+        if split == "evaluation":
+            return range(self.training_beds, self.training_beds + self.evaluation_beds)
+        raise ValueError(f"Unknown bed split {split!r}: choose 'training' or 'evaluation'.")
+
+    def bed_for_seed(self, seed: int, split: str = "training") -> int:
+        """The bed a reset with `seed` uses: round robin over the split, so consecutive
+        seeds fill one settled strip before the next is needed."""
+        beds = self.bed_range(split)
+        return beds[seed % len(beds)]
 
     @property
     def substeps(self) -> int:
@@ -100,11 +130,13 @@ class PenetrationConfig:
 
 
 def physics_payload(terrain: str, config: PenetrationConfig | None = None) -> dict:
-    """What names the physics of an episode on `terrain`: its spec's content hash and the
-    env config (default: this excavrl's). Results of different payloads are never mixed
-    (check-sim, collected datasets, the pipeline)."""
+    """What names the physics of an episode on `terrain`: its spec's content hash, the env
+    config (default: this excavrl's) and MuJoCo's version. Results of different payloads are
+    never mixed (check-sim, collected datasets, the pipeline)."""
+    import mujoco
+
     config = PenetrationConfig(terrain=terrain) if config is None else config
-    return {"spec": get_terrain(terrain).content_hash(), "env": config.to_dict()}
+    return {"spec": get_terrain(terrain).content_hash(), "env": config.to_dict(), "mujoco": mujoco.__version__}
 
 
 def physics_key(terrain: str, config: PenetrationConfig | None = None) -> str:

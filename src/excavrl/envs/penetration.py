@@ -31,7 +31,7 @@ from ..control.wrench import WrenchEstimator
 from ..primitives import PARAMETER_HIGH, PrimitiveExecutor, action_to_params
 from ..scene.beds import Bed, get_bed
 from ..scene.bucket import profile_points
-from ..scene.builder import Scene, build_scene
+from ..scene.builder import ActiveZone, Scene, build_scene
 from ..scene.rft import RFTBucket
 from ..terrains import get_terrain
 from .config import PenetrationConfig
@@ -48,7 +48,7 @@ class PenetrationEnv(gym.Env):
 
     def __init__(self, terrain: str | None = None, config: PenetrationConfig | None = None,
                  render_mode: str | None = None, use_cache: bool = True,
-                 render_size: tuple[int, int] = (480, 640)):
+                 render_size: tuple[int, int] = (480, 640), bed_split: str = "training"):
         if config is None:
             config = PenetrationConfig(terrain=terrain or "marble_chips")
         elif terrain is not None and terrain != config.terrain:
@@ -56,6 +56,8 @@ class PenetrationEnv(gym.Env):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r} is not supported: use None or 'rgb_array'.")
         self.config = config
+        self.bed_split = bed_split
+        self._bed_range = config.bed_range(bed_split)  # raises for an unknown split
         self.spec_terrain = get_terrain(config.terrain)
         self.render_mode = render_mode
         self.render_size = render_size
@@ -67,12 +69,16 @@ class PenetrationEnv(gym.Env):
         self._rft = RFTBucket(config.scene.bucket) if self.spec_terrain.model == "rft" else None
         pts = profile_points(config.scene.bucket)
         self._tip_local = pts["tip"]
-        # Centre of what the bucket can reach (x) from the origin: its footprint, widened by
-        # the largest sweep and the teeth's arc at the largest rotation (Table 1 maxima).
-        arc = float(np.linalg.norm(pts["tip"])) * np.sin(config.workspace_pitch_rad)
-        reach_lo = pts["heel"][0] - PARAMETER_HIGH[2] - arc
-        reach_hi = pts["tip"][0] + PARAMETER_HIGH[2] + arc
-        self._reach_center_offset = float(0.5 * (reach_lo + reach_hi))
+        # What the bucket can reach (x) from the origin: its footprint widened by the largest
+        # sweep and the teeth's arc at the largest rotation (Table 1 maxima: d_lim_x, a_lim),
+        # and what the teeth alone reach (the only part that goes below the surface's
+        # first few centimetres). Particles within a margin of either stay dynamic.
+        d_lim, a_lim = PARAMETER_HIGH[2], PARAMETER_HIGH[5]
+        arc = float(np.linalg.norm(pts["tip"])) * np.sin(a_lim)
+        reach_lo, reach_hi = pts["heel"][0] - d_lim - arc, pts["tip"][0] + d_lim + arc
+        margin = config.scene.active_margin_sizes * self.spec_terrain.mean_size_m
+        self._reach = (float(0.5 * (reach_lo + reach_hi)), float(0.5 * (reach_hi - reach_lo)) + margin)
+        self._teeth_reach = (float(pts["tip"][0]), d_lim + arc + margin)
         self._renderer = None
         self.scene: Scene | None = None
         self.executor = PrimitiveExecutor()
@@ -149,16 +155,23 @@ class PenetrationEnv(gym.Env):
         super().reset(seed=seed)
         cfg, rng = self.config, self.np_random
         options = options or {}
-        bed_index = int(options.get("bed", rng.integers(cfg.bed_pool_size)))
+        if "bed" in options:
+            bed_index = int(options["bed"])
+        elif seed is not None:
+            bed_index = cfg.bed_for_seed(seed, self.bed_split)
+        else:
+            bed_index = self._bed_range[int(rng.integers(len(self._bed_range)))]
         contact_x = float(options.get(
             "contact_x", rng.uniform(-0.5, 0.5) * cfg.contact_region_m))
         self._bed = self.bed(bed_index)
         self._last_bed, self._last_contact_x = bed_index, contact_x
         spec = self.spec_terrain
         wrist_x = contact_x - float(self._tip_local[0])
-        center = wrist_x + self._reach_center_offset
+        active = ActiveZone(center_x=wrist_x + self._reach[0], half_length_m=self._reach[1],
+                            deep_center_x=wrist_x + self._teeth_reach[0], deep_half_length_m=self._teeth_reach[1],
+                            deep_below_z_m=self._bed.fill_height_m - cfg.scene.design_depth_m)
         self.scene = build_scene(cfg.scene, cfg.gains, spec, self._bed.shapes, self._bed.pos,
-                                 self._bed.quat, self._bed.slab_width_m, active_center_x=center,
+                                 self._bed.quat, self._bed.slab_width_m, active=active,
                                  surface=(self._bed.surface_x_m, self._bed.surface_z_m))
         m, d = self.scene.model, self.scene.data
         self._particle_bodies = np.array([
@@ -267,6 +280,7 @@ class PenetrationEnv(gym.Env):
         depth = self.surface_z - self._teeth_z() if self._origin is not None else 0.0
         return {
             "depth_m": float(depth),
+            "teeth_height_m": self._teeth_z(),  # above the rigid tray bottom (how near the floor)
             "wrench": self.estimator.value.copy(),
             "max_contact_force_N": float(self.max_force),
             "jammed": bool(jammed),

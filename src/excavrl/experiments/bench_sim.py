@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from ..runtime.parallel import progress_bar
-from ..runtime.provenance import CPUShare, versions, write_json_atomic
+from ..runtime.provenance import CPUShare, hardware, versions, write_json_atomic
 
 
 def _bench_one(terrain: str, episodes: int, queue) -> None:
@@ -83,7 +83,41 @@ def _run(terrain: str, episodes: int, queue) -> None:
     _bench_one(terrain, episodes, queue)
 
 
-def bench_sim(terrains: list[str], episodes: int, json_path: str | None) -> dict:
+GOAL_REALTIME_FACTOR_CPU = 1.0  # every particle terrain at least real time per CPU second
+
+
+def load_reference(path: str) -> dict:
+    """A `bench sim --json` report to compare against, with a clear error if it is not one."""
+    import json
+    from pathlib import Path
+
+    try:
+        ref = json.loads(Path(path).read_text())
+        rows = ref["terrains"]
+        {t: r["realtime_factor_cpu"] for t, r in rows.items()}
+    except FileNotFoundError:
+        raise ValueError(f"--compare {path}: no such file. Give a report written by "
+                         "`excavrl bench sim --json FILE`.") from None
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise ValueError(f"--compare {path}: not a `bench sim --json` report ({type(exc).__name__}: {exc}).") from None
+    return ref
+
+
+def compare_rows(report: dict, reference: dict) -> dict:
+    """Per terrain: the reference's and this run's real-time factor per CPU second and their ratio."""
+    out = {}
+    for t, row in report["terrains"].items():
+        ref = reference["terrains"].get(t)
+        before = None if ref is None else ref["realtime_factor_cpu"]
+        out[t] = {"reference_realtime_factor_cpu": before, "realtime_factor_cpu": row["realtime_factor_cpu"],
+                  "speedup": None if not before else row["realtime_factor_cpu"] / before}
+    return out
+
+
+def bench_sim(terrains: list[str], episodes: int, json_path: str | None, compare: str | None = None) -> dict:
+    """Run the benchmark; with `compare`, also the side-by-side against that earlier report
+    (the same machine gives comparable factors: the report records its hardware)."""
+    reference = load_reference(compare) if compare else None
     ctx = mp.get_context("spawn")
     rows = []
     share = CPUShare()
@@ -96,8 +130,13 @@ def bench_sim(terrains: list[str], episodes: int, json_path: str | None) -> dict
             rows.append(q.get())
             p.join()
             progress.advance(bar)
-    report = {"terrains": {r["terrain"]: r for r in rows}, "versions": versions(),
-              "goal_realtime_factor": 5.0, "goal_peak_rss_MB": 300.0, "cpu_share": share.result()}
+    report = {"terrains": {r["terrain"]: r for r in rows}, "versions": versions(), "hardware": hardware(),
+              "goal_realtime_factor_cpu": GOAL_REALTIME_FACTOR_CPU, "goal_peak_rss_MB": 300.0,
+              "cpu_share": share.result()}
+    if reference is not None:
+        report["compare"] = {"reference": str(compare), "reference_hardware": reference.get("hardware"),
+                             "reference_versions": reference.get("versions"),
+                             "terrains": compare_rows(report, reference)}
     if json_path:
         write_json_atomic(json_path, report)
     return report

@@ -21,7 +21,7 @@ from ..policies.rollout import run_episode
 from ..runtime.episode_log import run_resumable
 from ..runtime.parallel import env_for, run_tasks
 from ..runtime.provenance import versions, write_json_atomic
-from ..scene.beds import get_bed
+from ..scene.beds import get_strip
 from ..terrains import get_terrain
 from .stats import CONFIDENCE, bootstrap_ci
 
@@ -53,19 +53,21 @@ def sim_key(terrain: str) -> str:
     return physics_key(terrain)
 
 
-def _bed(task) -> int:
-    terrain, seed = task
-    cfg = PenetrationConfig(terrain=terrain)
-    get_bed(get_terrain(terrain), cfg.scene, seed)
-    return seed
+def _strip(task) -> int:
+    terrain, strip = task
+    get_strip(get_terrain(terrain), PenetrationConfig(terrain=terrain).scene, strip)
+    return strip
 
 
-def prepare_beds(terrains, workers: int) -> None:
-    """Settle (or verify) every cached bed before episodes start using them."""
-    pool = PenetrationConfig().bed_pool_size
-    tasks = [(t, s) for t in terrains if get_terrain(t).model == "particles" for s in range(pool)]
+def prepare_beds(terrains, workers: int, beds=None) -> None:
+    """Settle (or verify) the strips that hold `beds` (default: every training and
+    evaluation bed) before episodes start using them, one strip per task."""
+    cfg = PenetrationConfig()
+    beds = range(cfg.training_beds + cfg.evaluation_beds) if beds is None else beds
+    strips = sorted({b // cfg.scene.strip_beds for b in beds})
+    tasks = [(t, s) for t in terrains if get_terrain(t).model == "particles" for s in strips]
     if tasks:
-        run_tasks(_bed, tasks, workers, "settling beds")
+        run_tasks(_strip, tasks, workers, "settling bed strips")
 
 
 def _task_key(task) -> str:
@@ -76,13 +78,17 @@ def _task_key(task) -> str:
 def _run_resumable(tasks: list, workers: int, json_path: str | None) -> list[dict]:
     """Run the episodes, appending each finished one to `<json>.episodes.jsonl`
     (`runtime.episode_log`: a resumed run runs only what the log lacks for today's physics)."""
+    def prepare(todo):
+        cfg = PenetrationConfig()
+        prepare_beds(sorted({t[0] for t in todo}), workers, beds={cfg.bed_for_seed(t[2]) for t in todo})
+
     if not json_path:
-        prepare_beds(sorted({t[0] for t in tasks}), workers)
+        prepare(tasks)
         return run_tasks(_episode, tasks, workers, "check-sim episodes")
     return run_resumable(_episode, tasks, _task_key, Path(str(json_path) + ".episodes.jsonl"),
                          lambda row: row.get("sim_key") == sim_key(row["terrain"]), workers, "check-sim episodes",
                          # a report rebuilt from a complete log settles nothing
-                         before=lambda todo: prepare_beds(sorted({t[0] for t in todo}), workers))
+                         before=prepare)
 
 
 def _stats(rows: list[dict]) -> dict:
@@ -123,6 +129,12 @@ def _ci_text(ci: list[float] | None, digits: int) -> str:
     return "" if ci is None else f", 95% CI [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
 
 
+def _quantiles(values) -> list[float] | None:
+    """5th, 50th and 95th percentiles, None for no values."""
+    values = [v for v in values if v == v]  # NaN: an episode logged before the field existed
+    return None if not values else [float(q) for q in np.quantile(values, [0.05, 0.5, 0.95])]
+
+
 def terrain_row(mine: list[dict]) -> dict:
     """One terrain's row of the report from its logged episodes.
 
@@ -140,8 +152,17 @@ def terrain_row(mine: list[dict]) -> dict:
     rnd = [r for r in mine if r["policy"] == "random"]
     sim = sum(r["sim_time_s"] for r in mine)
     wall = sum(r["wall_time_s"] for r in mine)
+    halted = [r for r in vd_rows if r["jammed"]]
+    target = PenetrationConfig().target_depth_m
     return {
         "vertical_downward_jam_rate": vd["jam_rate"],
+        # Where the plunge halts, and how far its teeth then are from the rigid bottom; and,
+        # for every plunge, how much bed lies under the target plane (surface - target).
+        "plunge_halt_depth_m_q05_50_95": _quantiles([r["final_depth_m"] for r in halted]),
+        "plunge_halt_floor_distance_m_q05_50_95": _quantiles([r.get("final_teeth_height_m", np.nan)
+                                                              for r in halted]),
+        "target_floor_distance_m_q05_50_95": _quantiles([r.get("final_teeth_height_m", np.nan) + r["final_depth_m"]
+                                                         - target for r in vd_rows]),
         "vertical_downward_jam_rate_ci95": _wilson95([r["jammed"] for r in vd_rows]),
         "vertical_downward_success_rate": vd["success_rate"],
         "vertical_downward_mean_max_contact_force_N": vd["mean_max_contact_force_N"],
@@ -182,6 +203,7 @@ def check_sim(terrains: list[str], episodes: int, random_episodes: int, workers:
                                "env": PenetrationConfig().to_dict()}}
     for t in terrains:
         report["terrains"][t] = terrain_row([r for r in rows if r["terrain"] == t])
+        report["terrains"][t]["median_particle_size_m"] = get_terrain(t).mean_size_m
     report["unstable_reasons"] = sorted({r["unstable_reason"] for r in rows if r["unstable"]})
     report["targets"] = targets(report)
     if json_path:
@@ -192,11 +214,14 @@ def check_sim(terrains: list[str], episodes: int, random_episodes: int, workers:
 # The issue's acceptance targets for the testbed (docs/physics.md, 'check-sim').
 PLUNGE_JAM_RATE = 0.8  # a straight plunge jams in >= 80% of episodes ...
 PLUNGE_TERRAINS_OF_FIVE = 4  # ... on >= 4 of the 5 rigid-object terrains
-SCRIPTED_MAX_JAM_RATE = 0.2
-SCRIPTED_MIN_SUCCESS_RATE = 0.5
+# The demonstrator a dataset is built from must be safe and must succeed: a demonstrator
+# that fails half the time is a terrain or demonstrator problem, not sub-optimality.
+SCRIPTED_MAX_JAM_RATE = 0.1
+SCRIPTED_MIN_SUCCESS_RATE = 0.8
 SCRIPTED_STEPS = (40.0, 120.0)
 SCRIPTED_MIN_RELATIVE_SPREAD = 0.15  # return std / |return mean|
-MIN_RANDOM_EPISODES = 200
+MIN_RANDOM_EPISODES = 1000
+FLOOR_CLEARANCE_SIZES = 1.0  # dynamic material under the target plane, in median particle lengths
 
 
 def targets(report: dict) -> list[dict]:
@@ -236,7 +261,20 @@ def targets(report: dict) -> list[dict]:
             f"{SCRIPTED_MIN_SUCCESS_RATE}, steps {SCRIPTED_STEPS[0]:.0f}-{SCRIPTED_STEPS[1]:.0f}, "
             f"spread >= {SCRIPTED_MIN_RELATIVE_SPREAD})",
             measured + ("" if not fails else " (misses: " + "; ".join(fails) + ")"), not fails)
+    for t in rigid:
+        r = rows[t]
+        q = r.get("target_floor_distance_m_q05_50_95")
+        need = FLOOR_CLEARANCE_SIZES * r["median_particle_size_m"]
+        add(f"{t}: >= {FLOOR_CLEARANCE_SIZES:g} median particle ({need * 1000:.0f} mm) of bed under the target "
+            "plane in 95% of plunges",
+            "not measured" if q is None else f"5th percentile {q[0] * 1000:.0f} mm, median {q[1] * 1000:.0f} mm",
+            None if q is None else q[0] >= need)
     if "fragmented_rocks" in rows and len(rows) > 1:
+        ret = {t: r["scripted_return_mean"] for t, r in rows.items()}
+        lowest = min(ret, key=ret.get)
+        add("fragmented rocks are the hardest terrain for the scripted demonstrator (lowest mean return)",
+            ", ".join(f"{t} {v:.1f}" for t, v in sorted(ret.items(), key=lambda kv: kv[1])),
+            lowest == "fragmented_rocks")
         force = {t: r["mean_max_contact_force_N"] for t, r in rows.items()}
         first, second = sorted(force, key=force.get, reverse=True)[:2]
         ci = {t: rows[t].get("mean_max_contact_force_N_ci95") for t in (first, second)}

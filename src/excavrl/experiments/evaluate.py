@@ -6,7 +6,9 @@ A *policy spec* names what to run, so worker processes can build it themselves:
     {"kind": "checkpoint", "path": <checkpoint dir>, "z_demo": [floats] | None, "weights": sha256}
     (`checkpoint_spec` builds the last: the weights' hash keys logged trials to these weights)
 Trial i of a terrain always uses seed EVAL_SEED_OFFSET + i (the same bed and first
-contact point for every method): comparisons between methods are paired.
+contact point for every method): comparisons between methods are paired. Trials run on
+the evaluation beds only (`bed_split="evaluation"`): no bed that produced demonstrations
+or fine-tuning episodes is ever evaluated on.
 """
 
 from __future__ import annotations
@@ -72,7 +74,7 @@ def trial_metrics(result, agent_dt_s: float) -> dict:
     return {"seed": result.seed, "train_seed": None, "return": result.episode_return, "success": result.success,
             "jammed": result.jammed, "steps": result.steps, "duration_s": result.steps * agent_dt_s,
             "mean_contact_force_N": result.mean_contact_force_N,
-            "max_contact_force_N": result.max_contact_force_N, "unstable": result.unstable}
+            "max_contact_force_N": result.max_contact_force_N, "unstable": result.unstable, "bed": result.bed}
 
 
 def _trial(task: tuple) -> dict:
@@ -80,7 +82,7 @@ def _trial(task: tuple) -> dict:
     import torch
 
     torch.set_num_threads(1)  # one worker per core: torch must not oversubscribe
-    env = env_for(terrain)
+    env = env_for(terrain, bed_split="evaluation")
     r = run_episode(env, build_policy(spec), seed)
     return {"terrain": terrain, **trial_metrics(r, 1.0 / env.unwrapped.config.agent_rate_hz)}
 

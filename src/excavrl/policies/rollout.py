@@ -28,6 +28,7 @@ class EpisodeResult:
     bed: int
     contact_x_m: float
     n_dynamic_particles: int
+    final_teeth_height_m: float = float("nan")  # teeth above the rigid tray bottom at the end (m)
     depth_trace_m: list[float] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -78,5 +79,5 @@ def run_episode(env, policy, seed: int, actions: np.ndarray | None = None,
         sim_time_s=info["sim_time_s"] - sim0, wall_time_s=time.perf_counter() - t0,
         mujoco_warnings=info["mujoco_warnings"], bed=base._last_bed,
         contact_x_m=base._last_contact_x, n_dynamic_particles=base.scene.n_dynamic_particles,
-        depth_trace_m=depths,
+        final_teeth_height_m=info["teeth_height_m"], depth_trace_m=depths,
     )

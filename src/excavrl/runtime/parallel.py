@@ -32,15 +32,15 @@ def progress_bar() -> Progress:
                     MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
 
 
-def env_for(terrain: str):
-    """A cached environment of this process for `terrain`."""
+def env_for(terrain: str, bed_split: str = "training"):
+    """A cached environment of this process for `terrain` on the beds of `bed_split`."""
     import gymnasium as gym
 
     import excavrl  # noqa: F401  (registers the env)
 
-    if terrain not in _ENVS:
-        _ENVS[terrain] = gym.make("excavrl/Penetration-v0", terrain=terrain)
-    return _ENVS[terrain]
+    if (terrain, bed_split) not in _ENVS:
+        _ENVS[terrain, bed_split] = gym.make("excavrl/Penetration-v0", terrain=terrain, bed_split=bed_split)
+    return _ENVS[terrain, bed_split]
 
 
 def run_tasks(fn: Callable, tasks: Iterable, workers: int, description: str,

@@ -28,6 +28,28 @@ def versions() -> dict:
     return out
 
 
+def hardware() -> dict:
+    """The machine a timing was taken on: CPU model, cores this process may use, memory."""
+    model = platform.processor() or None
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count()
+    try:
+        mem_gb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 1e9
+    except (ValueError, OSError, AttributeError):
+        mem_gb = None
+    return {"cpu_model": model, "usable_cores": cores, "machine": platform.machine(),
+            "memory_GB": None if mem_gb is None else round(mem_gb, 1)}
+
+
 class CPUShare:
     """How much of the machine a timed section really had: CPU time stolen by the hypervisor.
 

@@ -44,15 +44,17 @@ def set_options(spec: mujoco.MjSpec, cfg: SceneConfig, timestep_s: float | None 
     opt.iterations = cfg.solver_iterations
     opt.ls_iterations = 6
     opt.ccd_iterations = cfg.ccd_iterations
+    if not cfg.multi_point_convex:
+        opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MULTICCD
     spec.visual.global_.offwidth = 1280
     spec.visual.global_.offheight = 960
 
 
-def add_tray(spec: mujoco.MjSpec, cfg: SceneConfig, slab_width_m: float,
+def add_tray(spec: mujoco.MjSpec, cfg: SceneConfig, slab_width_m: float, length_m: float,
              front_alpha: float = 0.12) -> None:
-    """Tray bottom and four walls; the -y wall is see-through for the camera."""
+    """Tray bottom and four walls, `length_m` long inside; the -y wall is see-through for the camera."""
     wb = spec.worldbody
-    L, W, H, t = cfg.tray_length_m, slab_width_m, TRAY_HEIGHT_M, WALL_THICKNESS_M
+    L, W, H, t = length_m, slab_width_m, TRAY_HEIGHT_M, WALL_THICKNESS_M
     fr = (cfg.wall_friction, 0.005, 0.0001)
     parts = {
         "tray_bottom": ((0, 0, -t / 2), (L / 2 + t, W / 2 + t, t / 2), 1.0),
@@ -130,6 +132,32 @@ def add_continuum_visual(spec: mujoco.MjSpec, terrain: TerrainSpec, surface_x: n
             conaffinity=0, group=1, rgba=terrain_rgba(terrain)[:3] + (0.55,))  # see the bucket
 
 
+@dataclass(frozen=True)
+class ActiveZone:
+    """Which particles stay dynamic in an episode: those the bucket can reach, with a margin.
+
+    x is in the tray's frame (m). Everywhere, a particle is dynamic if its centre lies within
+    `half_length_m` of `center_x` (the bucket's whole reach plus the margin). A particle that
+    lies entirely below `deep_below_z_m` (the plane the teeth reach at the bed's design
+    depth, m above the bottom) must also lie within `deep_half_length_m` of `deep_center_x`
+    (the teeth's reach plus the margin): down there only the teeth ever come, so the rest of
+    that layer is frozen, still a margin away from anything the bucket touches.
+    """
+
+    center_x: float
+    half_length_m: float
+    deep_center_x: float
+    deep_half_length_m: float
+    deep_below_z_m: float
+
+    def dynamic(self, shapes: ParticleShapes, pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
+        near = np.abs(pos[:, 0] - self.center_x) < self.half_length_m
+        top = pos[:, 2] + shapes.world_half_extents(quat)[:, 2]
+        deep = top < self.deep_below_z_m
+        near_teeth = np.abs(pos[:, 0] - self.deep_center_x) < self.deep_half_length_m
+        return near & (~deep | near_teeth)
+
+
 @dataclass
 class Scene:
     """A compiled episode scene and the handles the controller needs."""
@@ -166,29 +194,24 @@ def scale_rotational_inertia(spec: mujoco.MjSpec, compiled: mujoco.MjModel, scal
 
 def build_scene(cfg: SceneConfig, gains: ImpedanceGains, terrain: TerrainSpec,
                 shapes: ParticleShapes | None, pos: np.ndarray | None, quat: np.ndarray | None,
-                slab_width_m: float, active_center_x: float | None = None,
-                with_bucket: bool = True,
-                surface: tuple[np.ndarray, np.ndarray] | None = None) -> Scene | mujoco.MjModel:
+                slab_width_m: float, active: ActiveZone | None = None, with_bucket: bool = True,
+                surface: tuple[np.ndarray, np.ndarray] | None = None,
+                tray_length_m: float | None = None) -> Scene | mujoco.MjModel:
     """Compile tray + particles (+ bucket) into a model ready to step.
 
-    Particles farther than `cfg.active_half_length_m` from `active_center_x`, or below
-    `cfg.frozen_below_m` (centre) with their highest point below `cfg.frozen_top_below_m`,
-    are frozen (static); None keeps every particle dynamic (settling).
-    Without the bucket (settling) the bare compiled model is returned.
+    Particles outside the `active` zone are frozen (static); None keeps every particle
+    dynamic (settling). The tray is
+    `tray_length_m` long (default `cfg.tray_length_m`, one bed). Without the bucket
+    (settling) the bare compiled model is returned.
     """
     spec = mujoco.MjSpec()
     spec.modelname = f"excavrl_{terrain.name}"
     set_options(spec, cfg)
-    add_tray(spec, cfg, slab_width_m)
+    length = cfg.tray_length_m if tray_length_m is None else tray_length_m
+    add_tray(spec, cfg, slab_width_m, length)
     n_dyn = 0
     if shapes is not None and len(shapes):
-        if active_center_x is None:
-            dynamic = np.ones(len(shapes), bool)
-        else:
-            frozen = pos[:, 2] < cfg.frozen_below_m
-            if cfg.frozen_top_below_m is not None:
-                frozen &= shapes.top_z(pos, quat) < cfg.frozen_top_below_m
-            dynamic = (np.abs(pos[:, 0] - active_center_x) < cfg.active_half_length_m) & ~frozen
+        dynamic = np.ones(len(shapes), bool) if active is None else active.dynamic(shapes, pos, quat)
         n_dyn = int(dynamic.sum())
         add_particles(spec, terrain, shapes, pos, quat, dynamic)
     if surface is not None and (shapes is None or not len(shapes)):
@@ -196,7 +219,7 @@ def build_scene(cfg: SceneConfig, gains: ImpedanceGains, terrain: TerrainSpec,
     if not with_bucket:
         return spec.compile()
     add_bucket(spec, cfg.bucket)  # actuators follow once its mass is known
-    add_camera(spec, 0.0 if active_center_x is None else active_center_x, cfg.fill_height_m)
+    add_camera(spec, 0.0 if active is None else active.deep_center_x, cfg.fill_height_m(terrain.mean_size_m))
     # Compile once to learn the bucket's mass, then add the impedance actuators.
     probe = spec.compile()
     scale_rotational_inertia(spec, probe, terrain.rotational_inertia_scale)
@@ -216,5 +239,5 @@ def build_scene(cfg: SceneConfig, gains: ImpedanceGains, terrain: TerrainSpec,
         qpos=np.array([model.jnt_qposadr[j] for j in jids]),
         teeth_site=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "teeth"),
         bucket_body=bid, bucket_geoms=bucket_geoms, n_dynamic_particles=n_dyn,
-        slab_width_m=slab_width_m, tray_length_m=cfg.tray_length_m, gains=gains,
+        slab_width_m=slab_width_m, tray_length_m=length, gains=gains,
     )

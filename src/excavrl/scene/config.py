@@ -51,52 +51,57 @@ class SceneConfig:
     """The tray, the particle bed and the physics solver."""
 
     bucket: BucketGeometry = BucketGeometry()
-    tray_length_m: float = 0.36  # interior, along x (the bucket's working plane)
+    tray_length_m: float = 0.36  # the bed one episode holds, along x (the bucket's working plane)
     side_gap_m: float = 0.012  # free space between a bucket side plate and a tray wall
-    fill_height_m: float = 0.07  # bed surface above the tray bottom: a shallow tray, 2 cm under the target
+    # The bed is deep enough that a jam reads the terrain, not the tray: under the plane
+    # the teeth reach at `design_depth_m` (the task's target) lie `floor_clearance_sizes`
+    # median particle lengths of dynamic material above the rigid bottom.
+    design_depth_m: float = 0.05
+    floor_clearance_sizes: float = 1.25
+    continuum_fill_height_m: float = 0.07  # a continuum (RFT) has no bottom to reach: drawing only
+    strip_beds: int = 4  # beds cut, side by side, from one long settled strip
     wall_friction: float = 0.2  # smooth acrylic walls: keep the slab from carrying load
-    timestep_s: float = 0.001  # physics = controller period: the 1 kHz impedance loop
-    solver_iterations: int = 15  # CG iterations: 10 let a still hull pile blow up, 15 held it
+    # Physics = controller period: the impedance law runs on every step (500 Hz). The
+    # particles' contact time constants are at least 3-4 steps (docs/physics.md, 'Solver').
+    timestep_s: float = 0.002
+    solver_iterations: int = 15  # CG iterations: a still pile stays at rest (`excavrl bench beds`)
     ccd_iterations: int = 8  # convex-collision iterations (MuJoCo default 35): -15% step time
-    # Particles farther than this from the centre of the bucket's reach (x) at reset, or
-    # with their centre below `frozen_below_m` and their highest point below
-    # `frozen_top_below_m`, are frozen into static geometry: frozen particles cost no
-    # solver time, and the frozen bottom layer confines the bed like the deep tray of the
-    # paper. None of these changes the settled bed (EPISODE_ONLY_FIELDS).
-    active_half_length_m: float = 0.10
-    frozen_below_m: float = 0.015
-    # The teeth stop at the target depth, 0.02 m above the bottom of a 0.07 m fill: a
-    # bottom particle poking above that plane stays dynamic, or a tilted frozen strip
-    # would be an immovable floor just short of the target (docs/physics.md, 'Active zone').
-    # None: the centre alone decides.
-    frozen_top_below_m: float | None = 0.02
+    # Convex pairs (hulls) collide at several points (MuJoCo's multi-CCD) instead of one.
+    multi_point_convex: bool = True
+    # Particles more than this many median particle lengths (x) beyond what the bucket can
+    # reach from its first contact (below the target plane: what its teeth can reach) are
+    # frozen into static geometry (builder.ActiveZone): frozen particles cost no solver
+    # time. It does not change the settled bed (EPISODE_ONLY_FIELDS).
+    active_margin_sizes: float = 1.0
 
     def __post_init__(self) -> None:
         _positive("SceneConfig", tray_length_m=self.tray_length_m, side_gap_m=self.side_gap_m,
-                  fill_height_m=self.fill_height_m, timestep_s=self.timestep_s,
-                  active_half_length_m=self.active_half_length_m)
-        if not 0.0 <= self.frozen_below_m < self.fill_height_m:
-            raise ValueError(f"SceneConfig.frozen_below_m={self.frozen_below_m} is invalid: expected "
-                             f"0 <= frozen_below_m < fill_height_m ({self.fill_height_m} m).")
-        top = self.frozen_top_below_m
-        if top is not None and not 0.0 <= top < self.fill_height_m:
-            raise ValueError(f"SceneConfig.frozen_top_below_m={top} is invalid: expected None or "
-                             f"0 <= frozen_top_below_m < fill_height_m ({self.fill_height_m} m).")
-        if self.fill_height_m < 0.06:
-            raise ValueError(
-                f"SceneConfig.fill_height_m={self.fill_height_m} is too shallow: the target "
-                "depth is 0.05 m; use >= 0.06 m."
-            )
+                  design_depth_m=self.design_depth_m, floor_clearance_sizes=self.floor_clearance_sizes,
+                  continuum_fill_height_m=self.continuum_fill_height_m, timestep_s=self.timestep_s)
+        if not self.active_margin_sizes >= 0:
+            raise ValueError(f"SceneConfig.active_margin_sizes={self.active_margin_sizes} is invalid: expected >= 0.")
+        if self.continuum_fill_height_m <= self.design_depth_m:
+            raise ValueError(f"SceneConfig.continuum_fill_height_m={self.continuum_fill_height_m} is too shallow: "
+                             f"it must exceed design_depth_m ({self.design_depth_m} m).")
         if not 1e-4 <= self.timestep_s <= 0.004:
             raise ValueError(
                 f"SceneConfig.timestep_s={self.timestep_s} is invalid: expected 1e-4..4e-3 s."
             )
+        if not 1 <= self.strip_beds <= 64:
+            raise ValueError(f"SceneConfig.strip_beds={self.strip_beds} is invalid: expected 1..64.")
         if not 1 <= self.ccd_iterations <= 200:
             raise ValueError(f"SceneConfig.ccd_iterations={self.ccd_iterations} is invalid: 1..200.")
         if not 1 <= self.solver_iterations <= 200:
             raise ValueError(
                 f"SceneConfig.solver_iterations={self.solver_iterations} is invalid: 1..200."
             )
+
+    def fill_height_m(self, mean_particle_size_m: float) -> float:
+        """Bed surface above the tray bottom (m) for particles of this median length
+        (0 = a continuum): the design depth plus the floor clearance."""
+        if mean_particle_size_m <= 0:
+            return self.continuum_fill_height_m
+        return self.design_depth_m + self.floor_clearance_sizes * mean_particle_size_m
 
     def slab_width_m(self, mean_particle_size_m: float = 0.0) -> float:
         """Tray interior width (y): the bucket plus a gap on each side.
@@ -116,4 +121,4 @@ class SceneConfig:
 
 
 # Applied when an episode's scene is built; they do not shape the settled bed.
-EPISODE_ONLY_FIELDS = ("active_half_length_m", "frozen_below_m", "frozen_top_below_m")
+EPISODE_ONLY_FIELDS = ("active_margin_sizes",)

@@ -67,11 +67,11 @@ register(TerrainSpec(
     # (~0.2 x the 8-10 mm radius). A plunge jammed 1 of 5 times without it, 4 of 5 with it
     # on the same seeds (8 of 20 in check-sim; docs/physics.md), at about half the speed.
     rolling_friction_m=0.002,
-    solref_timeconst_s=0.004,
+    solref_timeconst_s=0.006,  # 3 physics steps of 2 ms: a still capsule pile stays at rest
     physical_size_range_m=(0.006, 0.010),
     sources="Density: quartz 2650 kg/m^3; friction: gravel-on-gravel 0.4-0.6; rolling "
             "resistance for shape: Wensrich & Katterfeld, Powder Technol. 2012 (mu_r 0.1-0.3).",
-    spec_version=2,
+    spec_version=3,  # v3: 6 ms contacts for the 2 ms physics step (v2: 4 ms)
 ))
 
 register(TerrainSpec(
@@ -84,14 +84,14 @@ register(TerrainSpec(
     size_range_m=(0.038, 0.048),
     aspect_range=(0.65, 0.9),
     flatness_range=(0.55, 0.8),
-    irregularity=0.3,
-    hull_points=14,  # many facets: compact, blocky chips
+    irregularity=0.5,  # chipped blocks filling ~0.63 of their box
+    hull_points=12,  # 4 facet points beyond the corners: compact, blocky chips
     density_kg_m3=2700.0,  # calcite
     friction=0.65,  # crushed stone 0.6-0.8
-    solref_timeconst_s=0.008,  # hull piles: 4 ms blew up a still bed at 1 ms steps
+    solref_timeconst_s=0.008,  # 4 physics steps of 2 ms: a still hull pile stays at rest
     physical_size_range_m=(0.010, 0.025),
     sources="Density: calcite 2710 kg/m^3; friction: crushed limestone 0.6-0.8.",
-    spec_version=2,  # v2: 38-48 mm (was 30-40 mm)
+    spec_version=3,  # v3: chipped-block hulls (v2: hulls of points on an ellipsoid)
 ))
 
 register(TerrainSpec(
@@ -104,7 +104,7 @@ register(TerrainSpec(
     flatness_range=(0.17, 0.24),  # thickness / length (coarse-grained: >= 6 mm for stability)
     density_kg_m3=650.0,  # wet bark solid density 500-800
     friction=0.85,  # fibrous bark 0.6-0.9
-    solref_timeconst_s=0.008,  # softer: light thin strips are stiff-contact unstable at 1 ms
+    solref_timeconst_s=0.008,  # 4 physics steps of 2 ms (light thin strips: unstable when stiffer)
     rotational_inertia_scale=2.0,  # light strips spun up to 37 rad/s in plunges at 1x
     physical_size_range_m=(0.020, 0.050),
     sources="Bark density 500-800 kg/m^3 (USDA Wood Handbook); friction 0.6-0.9.",
@@ -120,7 +120,8 @@ register(TerrainSpec(
     flatness_range=(0.4, 0.8),
     density_kg_m3=550.0,  # beech/pine 450-700
     friction=0.4,  # planed wood on wood 0.3-0.5
-    solref_timeconst_s=0.006,  # light blocks: 4 ms gave spurious spin-ups
+    solref_timeconst_s=0.008,  # 4 physics steps: flat faces rattle at 2 ms steps with 6 ms
+    spec_version=2,  # v2: 8 ms contacts for the 2 ms physics step (v1: 6 ms)
     rotational_inertia_scale=2.0,  # at 1x blocks still spun up to 90 rad/s (one left the tray)
     physical_size_range_m=(0.020, 0.050),
     sources="Wood density 450-700 kg/m^3; wood-on-wood friction 0.3-0.5 (USDA Wood Handbook).",
@@ -136,16 +137,15 @@ register(TerrainSpec(
     size_range_m=(0.045, 0.08),
     aspect_range=(0.45, 0.9),
     flatness_range=(0.3, 0.65),
-    irregularity=0.7,
-    hull_points=9,  # few facets: sharp edges and corners
+    irregularity=0.7,  # deeply chipped blocks filling ~0.49 of their box
+    hull_points=8,  # the corners alone: 12 facets, sharp edges and corners
     density_kg_m3=2700.0,  # granite/limestone
     friction=0.75,
-    # Rock is the stiffest material here: as stiff as wood blocks' contacts at least. At 8 ms
-    # (v1) the scripted demonstrator found the rocks the easiest terrain; 4 ms blew up
-    # still hull piles at 1 ms steps.
-    solref_timeconst_s=0.006,
+    # 4 physics steps of 2 ms, the stiffest contact a still hull pile holds at that step
+    # (6 ms rattled); as stiff as every other flat-faced terrain.
+    solref_timeconst_s=0.008,
     held_out=True,
     physical_size_range_m=(0.020, 0.060),
     sources="Density: granite 2650-2750 kg/m^3; friction: fractured rock 0.6-0.8.",
-    spec_version=2,  # v2: 45-80 mm, 6 ms contacts (was 35-65 mm, 8 ms)
+    spec_version=3,  # v3: chipped-block hulls (v2: 45-80 mm hulls of points on an ellipsoid)
 ))
