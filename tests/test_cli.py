@@ -43,10 +43,11 @@ def test_check_sim_writes_the_json_report(tmp_path):
 
 
 def _terrain_row(**over):
-    row = {"vertical_downward_jam_rate": 0.9, "scripted_success_rate": 0.7, "scripted_jam_rate": 0.0,
-           "scripted_mean_steps": 80.0, "scripted_return_std_over_abs_mean": 0.3,
+    row = {"vertical_downward_jam_rate": 0.9, "scripted_success_rate": 0.85, "scripted_jam_rate": 0.0,
+           "scripted_mean_steps": 80.0, "scripted_return_std_over_abs_mean": 0.3, "scripted_return_mean": -50.0,
+           "median_particle_size_m": 0.04, "target_floor_distance_m_q05_50_95": [0.045, 0.05, 0.055],
            "mean_max_contact_force_N": 60.0, "fixed_sequence_final_depth_std_m": 0.002,
-           "random_episodes": 40, "unstable_episodes": 0, "mujoco_warnings": 0,
+           "random_episodes": 200, "unstable_episodes": 0, "mujoco_warnings": 0,
            "scripted_mean_steps_ci95": [70.0, 90.0], "mean_max_contact_force_N_ci95": [55.0, 65.0]}
     return {**row, **over}
 
@@ -57,6 +58,7 @@ def test_check_sim_targets_name_what_is_missed():
     rows = {t: _terrain_row() for t in ("sand", "pea_pebbles", "marble_chips", "red_mulch",
                                         "wood_blocks", "fragmented_rocks")}
     rows["fragmented_rocks"]["mean_max_contact_force_N"] = 90.0
+    rows["fragmented_rocks"]["scripted_return_mean"] = -70.0
     assert all(t["met"] for t in targets({"terrains": rows}))
     rows["marble_chips"]["vertical_downward_jam_rate"] = 0.2
     rows["wood_blocks"]["vertical_downward_jam_rate"] = 0.4
@@ -64,7 +66,17 @@ def test_check_sim_targets_name_what_is_missed():
     rows["red_mulch"]["scripted_mean_steps_ci95"] = [118.0, 142.0]
     rows["sand"]["mean_max_contact_force_N"] = 95.0
     rows["pea_pebbles"]["unstable_episodes"] = 1
-    got = {t["target"].split(":")[0]: t for t in targets({"terrains": rows})}
+    rows["wood_blocks"]["target_floor_distance_m_q05_50_95"] = [0.03, 0.05, 0.055]  # under one particle
+    rows["sand"]["scripted_return_mean"] = -80.0
+    got = {t["target"]: t for t in targets({"terrains": rows})}
+    clearance = got["wood_blocks: >= 1 median particle (40 mm) of bed under the target plane in 95% of plunges"]
+    assert clearance["met"] is False and clearance["measured"].startswith("5th percentile 30 mm")
+    assert "sand: >= 1 median particle" not in " ".join(got)  # a continuum has no bottom to reach
+    hardest_return = got["fragmented rocks are the hardest terrain for the scripted demonstrator (lowest mean return)"]
+    assert hardest_return["met"] is False
+    assert hardest_return["measured"].startswith("sand -80.0, fragmented_rocks -70.0")
+    got = {t["target"].split(":")[0]: t for t in targets({"terrains": rows})
+           if "bed under the target" not in t["target"]}
     plunge = next(t for name, t in got.items() if name.startswith("vertical plunge"))
     assert plunge["met"] is False and plunge["measured"].startswith("3 of 5")
     assert got["red_mulch"]["met"] is False and "mean steps 130, 95% CI [118, 142]" in got["red_mulch"]["measured"]
@@ -74,7 +86,7 @@ def test_check_sim_targets_name_what_is_missed():
     assert hardest["met"] is False
     assert hardest["measured"].startswith("highest sand 95.0 N, 95% CI [55.0, 65.0], next fragmented_rocks 90.0 N")
     assert hardest["measured"].endswith("the intervals overlap")
-    assert got["0 unstable episodes over >= 200 random-action episodes"]["met"] is False
+    assert got["0 unstable episodes over >= 1000 random-action episodes"]["met"] is False
 
 
 def test_render_writes_a_filmstrip(tmp_path):
@@ -107,7 +119,7 @@ def test_check_sim_rebuilt_from_a_complete_log_settles_no_beds(tmp_path, monkeyp
     from excavrl.experiments import check_sim
 
     asked = []
-    monkeypatch.setattr(check_sim, "prepare_beds", lambda terrains, workers: asked.append(list(terrains)))
+    monkeypatch.setattr(check_sim, "prepare_beds", lambda terrains, workers, beds=None: asked.append(list(terrains)))
     out = str(tmp_path / "check.json")
     check_sim.check_sim(["sand"], episodes=1, random_episodes=0, workers=1, json_path=out)
     check_sim.check_sim(["sand"], episodes=1, random_episodes=0, workers=1, json_path=out)

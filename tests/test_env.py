@@ -32,9 +32,9 @@ def test_gymnasium_make_and_check_env():
 @pytest.mark.parametrize("terrain", ["sand", "wood_blocks"])
 def test_equal_seeds_give_equal_trajectories_and_reset_ignores_history(terrain):
     env = PenetrationEnv(terrain=terrain)
-    a = rollout(env, 7)
-    rollout(env, 99)  # some other history in between
-    b = rollout(env, 7)
+    a = rollout(env, 1)
+    rollout(env, 2)  # some other history in between (beds 1 and 2: one settled strip)
+    b = rollout(env, 1)
     np.testing.assert_array_equal(a, b)
 
 
@@ -71,16 +71,15 @@ def test_jamming_never_scores_better_than_not_jamming():
     assert worst >= -bound
 
 
-def test_a_plunge_toward_the_rigid_bottom_jams():
-    """Force builds behind a blocked bucket until the reflex halts it (how often a plunge
-    to the 5 cm target jams is measured by `excavrl check-sim`, not asserted here)."""
-    from excavrl.scene.config import SceneConfig
+def test_a_plunge_into_a_medium_too_stiff_to_penetrate_jams():
+    """Force builds behind a blocked bucket until the reflex halts it, on the z component
+    (a continuum 17 times as resistant as sand; how often a plunge into a real terrain
+    jams is measured by `excavrl check-sim`, not asserted here)."""
+    from excavrl.terrains import get_terrain, register
 
-    # a bed whose rigid bottom lies 5 mm under the target (short beds: a quick settle)
-    shallow = SceneConfig(design_depth_m=0.06, floor_clearance_sizes=0.15, strip_beds=2)
-    cfg = PenetrationConfig(terrain="wood_blocks", target_depth_m=0.06, scene=shallow, training_beds=4,
-                            evaluation_beds=2)
-    env = PenetrationEnv(terrain="wood_blocks", config=cfg)
+    register(dataclasses.replace(get_terrain("sand"), name="test_hardpan", rft_scale=10.0), replace=True)
+    cfg = PenetrationConfig(terrain="test_hardpan")
+    env = PenetrationEnv(config=cfg)
     for seed in range(3):
         env.reset(seed=seed)
         for _ in range(150):
@@ -88,8 +87,8 @@ def test_a_plunge_toward_the_rigid_bottom_jams():
             if term or trunc:
                 break
         assert info["jammed"] and not info["success"], seed
-        assert info["max_contact_force_N"] > cfg.reflex.force_z_N
-        assert info["depth_m"] < 0.06
+        assert info["wrench"][1] > cfg.reflex.force_z_N
+        assert info["depth_m"] < cfg.target_depth_m
 
 
 def test_bad_inputs_get_clear_errors():
@@ -152,7 +151,7 @@ def test_training_and_evaluation_beds_never_share_a_settled_strip():
     with pytest.raises(ValueError, match="bed split"):
         PenetrationEnv(terrain="sand", bed_split="test")
     with pytest.raises(ValueError, match="multiple"):
-        PenetrationConfig(terrain="sand", training_beds=60)
+        PenetrationConfig(terrain="sand", training_beds=62)
 
 
 def test_reset_options_pick_the_bed_and_contact_point():

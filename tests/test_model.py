@@ -4,13 +4,16 @@ control with zero MuJoCo warnings and no instability."""
 import numpy as np
 import pytest
 
-from excavrl.envs import PenetrationEnv
+from excavrl.envs import PenetrationConfig, PenetrationEnv
+from excavrl.scene.config import SceneConfig
 from excavrl.terrains import terrain_names
+
+ONE_BED_STRIPS = SceneConfig(strip_beds=1)  # the test settles one bed per terrain, not four
 
 
 @pytest.mark.parametrize("terrain", terrain_names()[:6])
 def test_terrain_runs_under_random_control_without_warnings(terrain):
-    env = PenetrationEnv(terrain=terrain)
+    env = PenetrationEnv(config=PenetrationConfig(terrain=terrain, scene=ONE_BED_STRIPS))
     obs, info = env.reset(seed=0, options={"bed": 0})
     assert info["approach_contact"], "the approach never touched the surface"
     rng = np.random.default_rng(0)

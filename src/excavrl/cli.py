@@ -129,13 +129,16 @@ def bench_sim_cmd(
     json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
     compare: Annotated[str | None, typer.Option(
         help="An earlier `bench sim --json` report (same machine): print its factors beside this run's.")] = None,
+    scene: Annotated[list[str] | None, typer.Option(
+        help="Override a scene field, FIELD=VALUE (repeatable), e.g. --scene timestep_s=0.001.")] = None,
 ) -> None:
     """Real-time factor per terrain on one core, time split and peak memory."""
+    from .experiments.bench_beds import parse_overrides
     from .experiments.bench_sim import bench_sim
 
     try:
         names = _terrain_list(terrain)
-        report = bench_sim(names, episodes, json_path, compare=compare)
+        report = bench_sim(names, episodes, json_path, compare=compare, scene_overrides=parse_overrides(scene))
     except ValueError as exc:
         _fail(exc)
     table = Table(title="bench sim (one core)")

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
 REFERENCE_RATE_S = 0.001  # the sample period the noise stds are given for (1 kHz)
 
 

@@ -4,7 +4,8 @@ Per particle terrain, one strip is settled from scratch (no cache) and measured:
 - the CPU time it took, per bed (the strip holds `strip_beds` beds);
 - particles per bed, the fill height and how level the surface came out;
 - a still-bed test: the settled strip stepped for `still_seconds` at the episode
-  physics with nothing touching it (no damping, no speed cap), then the particles'
+  physics (its rotational inertia scaling included) with nothing touching it (no
+  damping, no speed cap), then the particles'
   speeds (quantiles of each particle's largest linear and angular speed) and how far
   they crept from where the bed was stored. A bed that creeps or rattles here gives
   episodes a moving terrain and a noisy wrench before the bucket does anything.
@@ -59,6 +60,10 @@ def _still_bed(spec, cfg, strip, seconds: float) -> dict:
 
     model = build_scene(cfg, ImpedanceGains(), spec, strip.shapes, strip.pos, strip.quat, strip.slab_width_m,
                         with_bucket=False, tray_length_m=strip.length_m)
+    # The episode's rotational inertia scaling (builder.scale_rotational_inertia) on every particle.
+    for j in range(model.njnt):
+        adr, body = model.jnt_dofadr[j], model.jnt_bodyid[j]
+        model.dof_armature[adr:adr + 6] = (spec.rotational_inertia_scale - 1.0) * model.body_inertia[body].max()
     data = mujoco.MjData(model)
     for _ in range(int(round(seconds / model.opt.timestep))):
         mujoco.mj_step(model, data)

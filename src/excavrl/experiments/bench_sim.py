@@ -23,14 +23,15 @@ from ..runtime.parallel import progress_bar
 from ..runtime.provenance import CPUShare, hardware, versions, write_json_atomic
 
 
-def _bench_one(terrain: str, episodes: int, queue) -> None:
+def _bench_one(terrain: str, episodes: int, queue, scene_overrides: dict | None = None) -> None:
     import mujoco
 
+    from ..envs import PenetrationConfig, PenetrationEnv
     from ..policies.baselines import make_policy
-    from ..runtime.parallel import env_for
+    from .bench_beds import scene_config
 
-    env = env_for(terrain)
-    base = env.unwrapped
+    env = PenetrationEnv(config=PenetrationConfig(terrain=terrain, scene=scene_config(scene_overrides)))
+    base = env
     policy = make_policy("scripted")
     sim = wall = cpu = step_s = coll_s = solver_s = 0.0
     physics_steps = 0
@@ -78,9 +79,9 @@ def _enable_timers() -> None:
     mujoco.set_mjcb_time(time.perf_counter)
 
 
-def _run(terrain: str, episodes: int, queue) -> None:
+def _run(terrain: str, episodes: int, queue, scene_overrides: dict | None = None) -> None:
     _enable_timers()
-    _bench_one(terrain, episodes, queue)
+    _bench_one(terrain, episodes, queue, scene_overrides)
 
 
 GOAL_REALTIME_FACTOR_CPU = 1.0  # every particle terrain at least real time per CPU second
@@ -114,9 +115,14 @@ def compare_rows(report: dict, reference: dict) -> dict:
     return out
 
 
-def bench_sim(terrains: list[str], episodes: int, json_path: str | None, compare: str | None = None) -> dict:
+def bench_sim(terrains: list[str], episodes: int, json_path: str | None, compare: str | None = None,
+              scene_overrides: dict | None = None) -> dict:
     """Run the benchmark; with `compare`, also the side-by-side against that earlier report
-    (the same machine gives comparable factors: the report records its hardware)."""
+    (the same machine gives comparable factors: the report records its hardware).
+    `scene_overrides` (SceneConfig field -> value) measures another setting of a lever."""
+    from .bench_beds import scene_config
+
+    scene_config(scene_overrides)  # an unknown field fails before anything runs
     reference = load_reference(compare) if compare else None
     ctx = mp.get_context("spawn")
     rows = []
@@ -125,14 +131,14 @@ def bench_sim(terrains: list[str], episodes: int, json_path: str | None, compare
         bar = progress.add_task("bench sim", total=len(terrains))
         for t in terrains:
             q = ctx.Queue()
-            p = ctx.Process(target=_run, args=(t, episodes, q))
+            p = ctx.Process(target=_run, args=(t, episodes, q, scene_overrides))
             p.start()
             rows.append(q.get())
             p.join()
             progress.advance(bar)
     report = {"terrains": {r["terrain"]: r for r in rows}, "versions": versions(), "hardware": hardware(),
               "goal_realtime_factor_cpu": GOAL_REALTIME_FACTOR_CPU, "goal_peak_rss_MB": 300.0,
-              "cpu_share": share.result()}
+              "cpu_share": share.result(), "scene_overrides": scene_overrides or {}}
     if reference is not None:
         report["compare"] = {"reference": str(compare), "reference_hardware": reference.get("hardware"),
                              "reference_versions": reference.get("versions"),
