@@ -1,14 +1,13 @@
-"""Episodes over worker processes, with one environment per terrain per worker.
+"""Tasks over the current executor with a progress bar, and one environment per terrain per worker.
 
 Each worker runs single-threaded physics; with two cores, two workers is the measured
-optimum (more only oversubscribes). Results do not depend on the worker count: every
-episode is fully determined by its (terrain, policy, seed).
+optimum (more only oversubscribes). Results do not depend on the worker count or the
+executor (`runtime.executor`): every episode is fully determined by its (terrain,
+policy, seed).
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
-import os
 from collections.abc import Callable, Iterable
 from contextlib import contextmanager
 
@@ -20,11 +19,14 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
+from .executor import current_executor
+
 _ENVS: dict = {}
 
 
 def default_workers() -> int:
-    return max(1, os.cpu_count() or 1)
+    """How many one-CPU tasks the current executor runs at once (local: the CPUs this process may use)."""
+    return current_executor().workers
 
 
 def progress_bar() -> Progress:
@@ -44,34 +46,43 @@ def env_for(terrain: str):
 
 
 def run_tasks(fn: Callable, tasks: Iterable, workers: int, description: str,
-              on_result: Callable | None = None, start_method: str = "fork", unordered: bool = False) -> list:
-    """Map `fn` over tasks (in a pool when workers > 1), showing a progress bar.
+              on_result: Callable | None = None, start_method: str = "fork", unordered: bool = False,
+              cpus: float = 1, fresh_process: bool = False) -> list:
+    """Map `fn` over tasks on the current executor (at most `workers` at once), showing a progress bar.
 
     `start_method="forkserver"` once this process has run torch: its OpenMP thread pool
     does not survive a fork (the child can hang); forkserver children start clean.
+    `cpus`: the CPUs one task uses (a training's torch threads), which a Ray cluster
+    reserves for it; `fresh_process`: each task in a process of its own (a benchmark).
 
     `on_result` sees each result as it arrives (in task order), e.g. to log it;
     `unordered=True` hands results over as they finish (a log then loses only what is in
     flight, not the finished tasks queued behind a slow one) and returns them in that order.
     """
     tasks = list(tasks)
-    results = []
+    by_index: dict[int, object] = {}
+    arrival: list = []
+    next_up = [0]  # the next index to hand over in task order
+
     with progress_bar() as progress:
         bar = progress.add_task(description, total=len(tasks))
-        if workers <= 1 or len(tasks) <= 1:
-            for t in tasks:
-                results.append(fn(t))
+
+        def done(i: int, value) -> None:
+            progress.advance(bar)
+            if unordered:
+                arrival.append(value)
                 if on_result is not None:
-                    on_result(results[-1])
-                progress.advance(bar)
-        else:
-            with mp.get_context(start_method).Pool(workers) as pool:
-                for r in (pool.imap_unordered if unordered else pool.imap)(fn, tasks):
-                    results.append(r)
-                    if on_result is not None:
-                        on_result(r)
-                    progress.advance(bar)
-    return results
+                    on_result(value)
+                return
+            by_index[i] = value
+            while next_up[0] in by_index:
+                if on_result is not None:
+                    on_result(by_index[next_up[0]])
+                next_up[0] += 1
+
+        current_executor().map(fn, tasks, done, workers=workers, cpus=cpus, start_method=start_method,
+                               fresh_process=fresh_process, description=description)
+    return arrival if unordered else [by_index[i] for i in range(len(tasks))]
 
 
 @contextmanager
