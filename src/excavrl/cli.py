@@ -5,6 +5,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+from contextlib import contextmanager
 
 # Headless rendering by default (MuJoCo reads this when it is first imported).
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -47,6 +48,31 @@ def _fail(exc: Exception) -> None:
     raise typer.Exit(2)
 
 
+WORKERS_HELP = "Tasks at once (default: the CPUs this process may use; with --executor ray, the cluster's CPUs)."
+ExecutorOption = Annotated[str | None, typer.Option(
+    "--executor", help="Where the tasks run: local (worker processes here) | ray (a Ray cluster; needs "
+                       "excavrl[ray]). Default: $EXCAVRL_EXECUTOR, else local.")]
+AddressOption = Annotated[str | None, typer.Option(
+    "--address", help="With --executor ray: the cluster's head, HOST:PORT, or 'auto' (this node's cluster). "
+                      "Default: $RAY_ADDRESS, else a new cluster of this machine.")]
+
+
+@contextmanager
+def _executor(kind: str | None, address: str | None):
+    """Run the block's tasks on the executor asked for; a worker's death ends the command with its message."""
+    from .runtime.executor import ExecutorError, WorkerDied, make_executor, use_executor
+
+    try:
+        ex = make_executor(kind, address)
+    except ExecutorError as exc:
+        _fail(exc)
+    try:
+        with use_executor(ex, close=True):
+            yield ex
+    except WorkerDied as exc:
+        _fail(exc)
+
+
 @app.command()
 def terrains() -> None:
     """List the terrain specs."""
@@ -74,7 +100,9 @@ def check_sim_cmd(
     episodes: Annotated[int, typer.Option(help="Episodes per policy per terrain.")] = 20,
     random_episodes: Annotated[int, typer.Option(help="Random-action episodes in total.")] = 200,
     terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all'.")] = "all",
-    workers: Annotated[int, typer.Option(help="Worker processes (default: CPU cores).")] = 0,
+    workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
+    executor: ExecutorOption = None,
+    address: AddressOption = None,
     json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
 ) -> None:
     """Measure the testbed's phenomena and stability per terrain."""
@@ -87,7 +115,8 @@ def check_sim_cmd(
         names = _terrain_list(terrain)
     except ValueError as exc:
         _fail(exc)
-    report = check_sim(names, episodes, random_episodes, workers or default_workers(), json_path)
+    with _executor(executor, address):
+        report = check_sim(names, episodes, random_episodes, workers or default_workers(), json_path)
     table = Table(title=f"check-sim ({episodes} episodes per policy)")
     cols = ["vertical_downward_jam_rate", "scripted_success_rate", "scripted_jam_rate",
             "scripted_mean_steps", "scripted_return_mean", "scripted_return_std",
@@ -114,6 +143,10 @@ def check_sim_cmd(
 def bench_sim_cmd(
     episodes: Annotated[int, typer.Option(help="Scripted episodes per terrain.")] = 3,
     terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all'.")] = "all",
+    workers: Annotated[int, typer.Option(help="Terrains measured at once (1: each alone, the cleanest timing).")]
+    = 1,
+    executor: ExecutorOption = None,
+    address: AddressOption = None,
     json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
 ) -> None:
     """Real-time factor per terrain on one core, time split and peak memory."""
@@ -123,7 +156,10 @@ def bench_sim_cmd(
         names = _terrain_list(terrain)
     except ValueError as exc:
         _fail(exc)
-    report = bench_sim(names, episodes, json_path)
+    if workers < 1:
+        _fail(ValueError(f"--workers {workers}: give 1 or more."))
+    with _executor(executor, address):
+        report = bench_sim(names, episodes, json_path, workers)
     table = Table(title="bench sim (one core)")
     cols = ["realtime_factor", "realtime_factor_cpu", "ms_per_physics_step", "mj_step_share", "collision_share",
             "solver_share", "mean_contacts", "dynamic_particles", "peak_rss_MB"]
@@ -198,7 +234,9 @@ def collect(
     source: Annotated[str, typer.Option(help="scripted | teleop (the simulated operator) | both")] = "both",
     episodes: Annotated[int, typer.Option(help="Episodes per (terrain, source) dataset.")] = 20,
     preset: Annotated[str | None, typer.Option(help="'paper': 5 terrains x (100 scripted + 20 teleop).")] = None,
-    workers: Annotated[int, typer.Option(help="Worker processes (default: CPU cores).")] = 0,
+    workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
+    executor: ExecutorOption = None,
+    address: AddressOption = None,
     seed: Annotated[int, typer.Option(help="Base seed (episode i of a dataset uses base + i).")] = 0,
     data_dir: Annotated[str | None, typer.Option(help="Data folder (default: user data folder).")] = None,
     json_path: Annotated[str | None, typer.Option("--json", help="Write the collection report here.")] = None,
@@ -222,7 +260,8 @@ def collect(
             sources = COLLECT_SOURCES if source == "both" else (source,)
             requests = [CollectionRequest(t, s, episodes, seed) for t in names for s in sources]
         t0, share = time.perf_counter(), CPUShare()
-        report = run_collect(requests, _data_dir(data_dir), workers or None)
+        with _executor(executor, address):
+            report = run_collect(requests, _data_dir(data_dir), workers or None)
     except (ValueError, DataError) as exc:
         _fail(exc)
     wall = time.perf_counter() - t0
@@ -315,7 +354,9 @@ def data_summary(
 def data_check_extraction(
     terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all'.")] = "sand,wood_blocks",
     episodes: Annotated[int, typer.Option(help="Simulated-operator episodes per terrain.")] = 20,
-    workers: Annotated[int, typer.Option(help="Worker processes (default: CPU cores).")] = 0,
+    workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
+    executor: ExecutorOption = None,
+    address: AddressOption = None,
     json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
 ) -> None:
     """Replay extracted teleoperation actions on the same beds; report the bucket-path error."""
@@ -326,7 +367,8 @@ def data_check_extraction(
         names = _terrain_list(terrain)
     except ValueError as exc:
         _fail(exc)
-    report = check_extraction(names, episodes, workers or default_workers())
+    with _executor(executor, address):
+        report = check_extraction(names, episodes, workers or default_workers())
     table = Table(title="extraction replay error (mm)")
     for c in ("terrain", "episodes", "step median", "step p95", "episode max median", "episode max p95"):
         table.add_column(c)
@@ -342,7 +384,9 @@ def data_check_extraction(
 def data_compare_sources(
     terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all'.")] = "sand,wood_blocks",
     episodes: Annotated[int, typer.Option(help="Shared seeds per terrain (each runs both demonstrators).")] = 24,
-    workers: Annotated[int, typer.Option(help="Worker processes (default: CPU cores).")] = 0,
+    workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
+    executor: ExecutorOption = None,
+    address: AddressOption = None,
     json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
 ) -> None:
     """Scripted and simulated teleop demonstrators on the same beds: paired return difference."""
@@ -352,7 +396,8 @@ def data_compare_sources(
     try:
         names = _terrain_list(terrain)
         log = None if json_path is None else json_path + ".episodes.jsonl"  # resumes a killed run
-        report = compare_sources(names, episodes, workers or default_workers(), log_path=log)
+        with _executor(executor, address):
+            report = compare_sources(names, episodes, workers or default_workers(), log_path=log)
     except ValueError as exc:
         _fail(exc)
     table = Table(title=f"demonstrators on {episodes} shared seeds (return: mean +- std)")
@@ -375,7 +420,9 @@ def reproduce(
         help="quick (minutes) | standard (more data, red mulch unseen) | paper (full scale, fragmented rocks "
              "unseen) | tiny (CI)")] = "quick",
     out: Annotated[str, typer.Option(help="Output folder (resumes a run of the same config).")] = "runs/quick",
-    workers: Annotated[int, typer.Option(help="Worker processes for simulation (default: CPU cores).")] = 0,
+    workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
+    executor: ExecutorOption = None,
+    address: AddressOption = None,
 ) -> None:
     """Reproduce the paper in simulation: datasets, encoders, BC/IQL, fine-tuning, evaluation, report."""
     from pathlib import Path
@@ -389,9 +436,10 @@ def reproduce(
     except ValueError as exc:
         _fail(exc)
     _torch_threads()
-    pipe = Pipeline(cfg, Path(out), workers or default_workers(), log=console.print)
     try:
-        report = pipe.run()
+        with _executor(executor, address):
+            pipe = Pipeline(cfg, Path(out), workers or default_workers(), log=console.print)
+            report = pipe.run()
     except OSError as exc:
         if exc.errno == errno.ENOSPC:
             _fail(f"{exc}. The disk holding {out} is full: free some space, then run the same command "
@@ -409,12 +457,13 @@ def reproduce(
 
 
 def _torch_threads() -> None:
-    """Training runs alone (simulation workers are idle then): two threads on this 2-core machine."""
-    import os
-
+    """Training in this process runs alone (simulation workers are idle then): up to two threads
+    (a 256-wide update gains little from more), within the CPUs this process may use."""
     import torch
 
-    torch.set_num_threads(int(os.environ.get("EXCAVRL_TORCH_THREADS", min(2, os.cpu_count() or 1))))
+    from .runtime.executor import usable_cpus
+
+    torch.set_num_threads(int(os.environ.get("EXCAVRL_TORCH_THREADS", min(2, usable_cpus()))))
 
 
 def _episodes(terrain: str, data_dir: str | None, sources: str) -> list:
@@ -516,7 +565,9 @@ def evaluate(
     policy: Annotated[str, typer.Option(help="Checkpoint/run folder, or vertical_downward | scripted.")],
     terrain: Annotated[str, typer.Option(help="Terrain id.")],
     episodes: Annotated[int, typer.Option(help="Trials (evaluation seeds shared by every method).")] = 10,
-    workers: Annotated[int, typer.Option(help="Worker processes (default: CPU cores).")] = 0,
+    workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
+    executor: ExecutorOption = None,
+    address: AddressOption = None,
     data_dir: Annotated[str | None, typer.Option(help="Where the terrain's scripted demos are (for z_demo).")]
     = None,
     json_path: Annotated[str | None, typer.Option("--json", help="Write the trials and statistics here.")] = None,
@@ -552,7 +603,8 @@ def evaluate(
 
             make_policy(policy)
             spec = {"kind": "baseline", "name": policy}
-        trials = run_evaluate(terrain, spec, eval_seeds(episodes), workers or default_workers())
+        with _executor(executor, address):
+            trials = run_evaluate(terrain, spec, eval_seeds(episodes), workers or default_workers())
     except ValueError as exc:
         _fail(exc)
     stats = cell_stats(trials)

@@ -108,7 +108,7 @@ def main() -> None:
     out, pipe, z_demo = open_run(args, dataclasses.replace(preset(args.preset), held_out_terrains=()))
     c = pipe.cfg
     jobs = [(m, t, s) for m in METHODS for s in c.train_seeds for t in c.training_terrains]
-    tasks = [pipe.train_task(m, t, s, len(jobs)) for m, t, s in jobs]
+    tasks = [pipe.train_task(m, t, s) for m, t, s in jobs]
     if not args.summarize:
         run_tasks(_run_train_job, tasks, args.workers, "IQL and BC per terrain", on_result=print,
                   start_method="forkserver")

@@ -76,14 +76,14 @@ def main() -> None:
 
     def finetune(kind: str, terrains) -> None:
         jobs = [(t, s) for s in c.train_seeds for t in terrains]
-        tasks = [pipe.finetune_task(kind, t, s, len(jobs)) for t, s in jobs]
+        tasks = [pipe.finetune_task(kind, t, s) for t, s in jobs]
         run_tasks(_run_finetune_job, tasks, args.workers, f"fine-tune {kind}", on_result=print,
                   start_method="forkserver")
 
     phases = set() if args.summarize else {int(p) for p in args.phases.split(",")}
     first = min(3, args.trials)
     if 1 in phases:
-        tasks = [pipe.train_task("general", None, s, len(c.train_seeds)) for s in c.train_seeds]
+        tasks = [pipe.train_task("general", None, s) for s in c.train_seeds]
         run_tasks(_run_train_job, tasks, args.workers, "general IQL", on_result=print, start_method="forkserver")
         evaluate("general", c.held_out_terrains, args.trials)
     if 2 in phases:

@@ -73,7 +73,7 @@ def main() -> None:
     for v in [] if args.summarize else variants:
         kind, terrain, scaling, _ = VARIANTS[v]
         tasks = [dataclasses.replace(job, dest=str(folder(v, s)), settings={**job.settings, "reward_scaling": scaling})
-                 for s in c.train_seeds if (job := pipe.train_task(kind, terrain, s, len(c.train_seeds)))]
+                 for s in c.train_seeds if (job := pipe.train_task(kind, terrain, s))]
         run_tasks(_run_train_job, tasks, args.workers, f"{v}: train", on_result=print, start_method="forkserver")
         for trials in dict.fromkeys((min(3, args.trials), args.trials)):
             evaluate_cells(cells(v), eval_seeds(trials), args.workers, f"{v}: {trials} trials", log=log)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import shutil
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -135,7 +136,8 @@ def collect(requests: list[CollectionRequest], data_dir=None, workers: int | Non
         _check_demonstrator_version(staged, req, dd)
         _check_physics(staged, req, dd)
         have = {ep.seed for ep in staged}
-        tasks += [(req.terrain, req.source, s, str(dd.root)) for s in req.seeds() if s not in have]
+        # The folder by absolute path: a Ray worker's working directory is not this process's.
+        tasks += [(req.terrain, req.source, s, str(Path(dd.root).resolve())) for s in req.seeds() if s not in have]
     # Longest terrains first keeps both workers busy to the end.
     tasks.sort(key=lambda t: get_terrain(t[0]).model == "rft")
     results = run_tasks(_collect_one, tasks, workers, "collect") if tasks else []

@@ -7,23 +7,24 @@ cannot lower (on 2026-12-14 pea pebbles ran at 0.58x real time per CPU second wh
 check-sim, beside other jobs on a host stealing CPU, had logged 0.11x of wall time).
 
 Each terrain runs in a fresh process (so its peak RSS is its own), scripted episodes on
-cached beds. Time split: MuJoCo's own timers (collision, constraint solver, rest of
-mj_step) versus everything else in the agent step (Python control loop, RFT, wrench).
+cached beds, on the current executor (`runtime.executor`: local processes or a Ray
+cluster), one terrain at a time unless `workers` > 1. Time split: MuJoCo's own timers
+(collision, constraint solver, rest of mj_step) versus everything else in the agent step
+(Python control loop, RFT, wrench).
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import resource
 import time
 
 import numpy as np
 
-from ..runtime.parallel import progress_bar
+from ..runtime.parallel import run_tasks
 from ..runtime.provenance import CPUShare, versions, write_json_atomic
 
 
-def _bench_one(terrain: str, episodes: int, queue) -> None:
+def _bench_one(terrain: str, episodes: int) -> dict:
     import mujoco
 
     from ..policies.baselines import make_policy
@@ -56,7 +57,7 @@ def _bench_one(terrain: str, episodes: int, queue) -> None:
         coll_s += d.timer[T.mjTIMER_POS_COLLISION].duration - timers0[T.mjTIMER_POS_COLLISION]
         solver_s += d.timer[T.mjTIMER_CONSTRAINT].duration - timers0[T.mjTIMER_CONSTRAINT]
     # MuJoCo timers are in ms only when the timer callback is set; fall back to wall split.
-    queue.put({
+    return {
         "terrain": terrain,
         "realtime_factor": sim / wall,
         "realtime_factor_cpu": sim / max(cpu, 1e-9),
@@ -69,7 +70,7 @@ def _bench_one(terrain: str, episodes: int, queue) -> None:
         "peak_rss_MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "episodes": episodes,
         "sim_seconds": sim,
-    })
+    }
 
 
 def _enable_timers() -> None:
@@ -78,24 +79,16 @@ def _enable_timers() -> None:
     mujoco.set_mjcb_time(time.perf_counter)
 
 
-def _run(terrain: str, episodes: int, queue) -> None:
+def _run(task: tuple) -> dict:
+    terrain, episodes = task
     _enable_timers()
-    _bench_one(terrain, episodes, queue)
+    return _bench_one(terrain, episodes)
 
 
-def bench_sim(terrains: list[str], episodes: int, json_path: str | None) -> dict:
-    ctx = mp.get_context("spawn")
-    rows = []
+def bench_sim(terrains: list[str], episodes: int, json_path: str | None, workers: int = 1) -> dict:
     share = CPUShare()
-    with progress_bar() as progress:
-        bar = progress.add_task("bench sim", total=len(terrains))
-        for t in terrains:
-            q = ctx.Queue()
-            p = ctx.Process(target=_run, args=(t, episodes, q))
-            p.start()
-            rows.append(q.get())
-            p.join()
-            progress.advance(bar)
+    rows = run_tasks(_run, [(t, episodes) for t in terrains], workers, "bench sim", start_method="spawn",
+                     fresh_process=True)
     report = {"terrains": {r["terrain"]: r for r in rows}, "versions": versions(),
               "goal_realtime_factor": 5.0, "goal_peak_rss_MB": 300.0, "cpu_share": share.result()}
     if json_path:

@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..runtime.executor import current_executor, record_tasks
 from ..runtime.parallel import default_workers, run_tasks, torch_threads
 from ..runtime.provenance import CPUShare, TreeMemory, versions, write_json_atomic
 from ..terrains import get_terrain
@@ -61,6 +62,11 @@ class ReproduceConfig:
     eval_trials: int  # trials per cell and training seed (paper: 10)
     filmstrips: bool = True
     data_seed: int = 0
+    # Torch threads of each training and fine-tuning job. The weights depend on it (a
+    # matmul split over more threads sums in another order), so it is a setting of the run,
+    # not of the machine: the same on 2 cores or 128, on the local pool or Ray. One thread
+    # per job is also the fastest use of the cores while jobs outnumber them.
+    torch_threads: int = 1
 
     def __post_init__(self) -> None:
         for name in ("training_terrains", "held_out_terrains", "train_seeds"):
@@ -71,7 +77,7 @@ class ReproduceConfig:
             raise ValueError("ReproduceConfig.training_terrains is empty: name at least one terrain.")
         if set(self.training_terrains) & set(self.held_out_terrains):
             raise ValueError("ReproduceConfig: a terrain cannot be both a training and a held-out terrain.")
-        for name in ("scripted_episodes", "demo_k", "eval_trials", "finetune_rounds"):
+        for name in ("scripted_episodes", "demo_k", "eval_trials", "finetune_rounds", "torch_threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"ReproduceConfig.{name}={getattr(self, name)} must be >= 1.")
         for name in ("teleop_episodes", "encoder_steps", "iql_steps", "bc_steps"):
@@ -135,6 +141,10 @@ class Pipeline:
     records: dict = field(default_factory=dict)  # per stage: its record (wall_s, cpu_share, resumed, peak_rss_MB)
     skipped: set = field(default_factory=set)  # stages already done by an earlier run (their record is its)
 
+    def __post_init__(self) -> None:
+        # Absolute: the jobs name their folders by path, and a Ray worker's working directory is not ours.
+        self.out = Path(self.out).resolve()
+
     # --------------------------------------------------------------- stage bookkeeping
     def _stage(self, name: str, key: dict, fn, folder_key: dict | None = None) -> dict:
         """Run `fn(folder)` unless the stage's recorded hash matches; returns its record.
@@ -166,11 +176,14 @@ class Pipeline:
         self.log(f"stage {name}: {'resuming' if resumed else 'running'}")
         t0, share, memory = time.perf_counter(), CPUShare(), TreeMemory()
         try:
-            outputs = fn(folder)
+            with record_tasks() as maps:
+                outputs = fn(folder)
         finally:
             peak_mb = memory.stop()
+        # Each map's tasks with their wall and CPU seconds: what the cost model (experiments.plan) reads.
         record = {"hash": h, "wall_s": time.perf_counter() - t0, "cpu_share": share.result(), "resumed": resumed,
-                  "peak_rss_MB": peak_mb, "outputs": outputs}
+                  "peak_rss_MB": peak_mb, "executor": current_executor().name, "workers": self.workers,
+                  "maps": [m.to_dict() for m in maps], "outputs": outputs}
         self.records[name] = record
         write_json_atomic(marker, record)
         return record
@@ -233,26 +246,29 @@ class Pipeline:
         return {algo: {"steps": n, "log_every": max(1, n // 50), "checkpoint_every": max(1, n // 4)}
                 for algo, n in (("iql", c.iql_steps), ("bc", c.bc_steps))}
 
-    def train_task(self, kind: str, terrain: str | None, seed: int, n_jobs: int) -> _TrainJob:
+    def train_task(self, kind: str, terrain: str | None, seed: int) -> _TrainJob:
         """The job training policy `kind` ("iql", "bc", "general") on `terrain` (None: all training terrains)."""
         c = self.cfg
         settings = self.train_settings()["bc" if kind == "bc" else "iql"]
         return _TrainJob(str(self.out), self._seeds, kind, c.training_terrains if terrain is None else (terrain,),
-                         str(self._policy_dir(kind, terrain, seed)), seed, settings,
-                         _job_threads(self.workers, n_jobs))
+                         str(self._policy_dir(kind, terrain, seed)), seed, settings, c.torch_threads)
 
-    def finetune_task(self, kind: str, terrain: str, seed: int, n_jobs: int) -> _FinetuneJob:
+    def job_workers(self) -> int:
+        """How many training or fine-tuning jobs run at once: the workers' CPUs, `torch_threads` to a job."""
+        return max(1, self.workers // self.cfg.torch_threads)
+
+    def finetune_task(self, kind: str, terrain: str, seed: int) -> _FinetuneJob:
         """The job fine-tuning policy `kind` ("iql": terrain's own, "general") online on `terrain`."""
         c = self.cfg
         source = self._policy_dir(kind, None if kind == "general" else terrain, seed)
         return _FinetuneJob(str(self.out), self._seeds, kind, str(source), terrain, c.training_terrains,
                             terrain in c.held_out_terrains, str(self._policy_dir(f"{kind}_finetuned", terrain, seed)),
-                            seed, c.finetune_rounds, _job_threads(self.workers, n_jobs))
+                            seed, c.finetune_rounds, c.torch_threads)
 
     def policies(self) -> dict:
         c = self.cfg
         key = {"encoders": self.hashes["encoders"], **self.train_settings(), "seeds": c.train_seeds,
-               "terrains": c.training_terrains}
+               "terrains": c.training_terrains, "torch_threads": c.torch_threads}
 
         def run(folder: Path) -> dict:
             jobs = []  # IQL first: the longest jobs start first, so the pool's tail is short
@@ -260,9 +276,9 @@ class Pipeline:
                 jobs.append(("general", None, seed))
                 jobs += [("iql", t, seed) for t in c.training_terrains]
             jobs += [("bc", t, seed) for seed in c.train_seeds for t in c.training_terrains]
-            tasks = [self.train_task(kind, t, seed, len(jobs)) for kind, t, seed in jobs]
-            run_tasks(_run_train_job, tasks, self.workers, "policies (BC, IQL, general IQL)",
-                      on_result=lambda m: self.log(f"  {m}"), start_method="forkserver")
+            tasks = [self.train_task(kind, t, seed) for kind, t, seed in jobs]
+            run_tasks(_run_train_job, tasks, self.job_workers(), "policies (BC, IQL, general IQL)",
+                      on_result=lambda m: self.log(f"  {m}"), start_method="forkserver", cpus=c.torch_threads)
             return {}
 
         return self._stage("policies", key, run)
@@ -270,7 +286,8 @@ class Pipeline:
     def finetune(self) -> dict:
         c = self.cfg
         # The held-out terrains' demos too (policies depend on the training data only).
-        key = {"policies": self.hashes["policies"], "data": self.hashes["data"], "rounds": c.finetune_rounds}
+        key = {"policies": self.hashes["policies"], "data": self.hashes["data"], "rounds": c.finetune_rounds,
+               "torch_threads": c.torch_threads}
 
         def run(folder: Path) -> dict:
             jobs = []  # held-out terrains first: their episodes are the slowest to simulate
@@ -278,9 +295,9 @@ class Pipeline:
                 jobs += [("general", t, seed) for t in c.held_out_terrains]
                 jobs += [("general", t, seed) for t in c.training_terrains]
                 jobs += [("iql", t, seed) for t in c.training_terrains]
-            tasks = [self.finetune_task(kind, terrain, seed, len(jobs)) for kind, terrain, seed in jobs]
-            run_tasks(_run_finetune_job, tasks, self.workers, "fine-tuning (online IQL)",
-                      on_result=lambda m: self.log(f"  {m}"), start_method="forkserver")
+            tasks = [self.finetune_task(kind, terrain, seed) for kind, terrain, seed in jobs]
+            run_tasks(_run_finetune_job, tasks, self.job_workers(), "fine-tuning (online IQL)",
+                      on_result=lambda m: self.log(f"  {m}"), start_method="forkserver", cpus=c.torch_threads)
             return {}
 
         return self._stage("finetune", key, run)
@@ -456,16 +473,6 @@ def _episodes_of(out: Path, seeds: dict, terrain: str, source: str | None = None
             if ep.seed in seeds.get((terrain, s), ())]
 
 
-def _job_threads(workers: int, jobs: int) -> int:
-    """Torch threads per job: the cores divided among the jobs that run at once.
-
-    Two one-thread jobs on two cores beat one two-thread job after another: a 256-wide
-    update is too small to split well, and a two-thread update stalls whenever the
-    other core is taken (this machine's hypervisor took ~40% of its CPU time at times).
-    """
-    return max(1, (os.cpu_count() or 1) // max(1, min(workers, jobs)))
-
-
 @dataclass(frozen=True)
 class _TrainJob:
     """One offline training, picklable: the worker loads its episodes and the frozen encoders itself."""
@@ -477,7 +484,10 @@ class _TrainJob:
     dest: str
     seed: int
     settings: dict  # IQLConfig / BCConfig fields
-    threads: int
+    threads: int  # torch threads (ReproduceConfig.torch_threads)
+
+    def __str__(self) -> str:
+        return f"train {self.kind} on {', '.join(self.terrains)}, seed {self.seed} -> {self.dest}"
 
 
 def _run_train_job(job: _TrainJob) -> str:
@@ -508,7 +518,10 @@ class _FinetuneJob:
     dest: str
     seed: int
     rounds: int
-    threads: int
+    threads: int  # torch threads (ReproduceConfig.torch_threads)
+
+    def __str__(self) -> str:
+        return f"fine-tune {self.kind} on {self.terrain}, seed {self.seed} -> {self.dest}"
 
 
 def _run_finetune_job(job: _FinetuneJob) -> str:
@@ -535,8 +548,8 @@ def _run_finetune_job(job: _FinetuneJob) -> str:
 
 def _finetune_record(job: _FinetuneJob) -> dict:
     """What a finished fine-tuning depended on, as JSON: paths relative to the run (a moved run
-    folder keeps its jobs); threads aside (they do not change the result)."""
-    rec = {k: v for k, v in dataclasses.asdict(job).items() if k not in ("out", "seeds", "threads")}
+    folder keeps its jobs); its torch threads too (the weights depend on them)."""
+    rec = {k: v for k, v in dataclasses.asdict(job).items() if k not in ("out", "seeds")}
     rec.update(source=os.path.relpath(job.source, job.out), dest=os.path.relpath(job.dest, job.out))
     rec["seeds"] = sorted([t, s, sorted(v)] for (t, s), v in job.seeds.items())
     return json.loads(json.dumps(rec))
@@ -544,10 +557,13 @@ def _finetune_record(job: _FinetuneJob) -> dict:
 
 def _filmstrip_job(task: tuple) -> tuple[str, str, str | None]:
     """Render one penetration to a filmstrip PNG; (terrain, name, error or None)."""
+    import torch
+
     from .evaluate import build_policy
     from .render import render_episode
 
     terrain, name, spec, path, seed = task
+    torch.set_num_threads(1)  # one worker per core
     try:
         render_episode(terrain, build_policy(spec), path, seed)
     except RuntimeError as exc:
