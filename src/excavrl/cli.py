@@ -44,7 +44,7 @@ def _write_report(json_path: str | None, report: dict) -> None:
 
 
 def _fail(exc: Exception) -> None:
-    console.print(f"[red]error:[/red] {exc}")
+    console.print(f"[red]error:[/red] {escape(str(exc))}")  # a message's [brackets] are not markup
     raise typer.Exit(2)
 
 

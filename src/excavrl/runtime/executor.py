@@ -272,6 +272,8 @@ def _worker_main(conn, fn, one_task: bool) -> None:
             reply = (i, False, exc, traceback.format_exc())
         try:
             conn.send(reply)
+        except (BrokenPipeError, ConnectionResetError, EOFError):
+            return  # the driver is gone (killed): nobody waits for the result
         except Exception as exc:  # noqa: BLE001 (an unpicklable result or exception)
             conn.send((i, False, RuntimeError(f"{type(exc).__name__}: {exc} (sending the result back)"),
                        traceback.format_exc()))
