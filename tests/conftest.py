@@ -13,6 +13,9 @@ if "EXCAVRL_CACHE_DIR" not in os.environ:
     atexit.register(shutil.rmtree, _session_beds, ignore_errors=True)
     os.environ["EXCAVRL_CACHE_DIR"] = _session_beds
 os.environ.setdefault("MUJOCO_GL", "egl")
+# The tests' Ray clusters are of this machine alone: Ray's switch for a single-node cluster
+# makes them listen on loopback (read when ray is first imported, so set here).
+os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 # Under pytest-xdist one test process runs per core: each keeps torch to one thread so
 # the processes do not oversubscribe the cores.
 if "PYTEST_XDIST_WORKER" in os.environ:
