@@ -423,6 +423,9 @@ def reproduce(
     workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
     executor: ExecutorOption = None,
     address: AddressOption = None,
+    plan: Annotated[bool, typer.Option(
+        "--plan", help="Run nothing: predict the wall time of the run in --out on 1, 2, 8, 32, 128 (and --workers) "
+                       "workers from its stage records.")] = False,
 ) -> None:
     """Reproduce the paper in simulation: datasets, encoders, BC/IQL, fine-tuning, evaluation, report."""
     from pathlib import Path
@@ -431,6 +434,9 @@ def reproduce(
     from .experiments.reproduce import preset as get_preset
     from .runtime.parallel import default_workers
 
+    if plan:
+        _print_plan(out, workers)
+        return
     try:
         cfg = get_preset(preset)
     except ValueError as exc:
@@ -454,6 +460,42 @@ def reproduce(
         table.add_row(c["claim"], c["measured"], c["verdict"])
     console.print(table)
     console.print(f"wall time {pipe.wall.get('total', 0):.0f} s; report: {Path(out) / 'report.html'}")
+
+
+def _print_plan(out: str, workers: int) -> None:
+    """`reproduce --plan`: the predicted wall times as a table, written to <out>/plan.json too."""
+    from pathlib import Path
+
+    from .experiments.plan import DEFAULT_WORKERS, plan_run
+    from .runtime.provenance import write_json_atomic
+
+    counts = tuple(sorted(set(DEFAULT_WORKERS) | ({workers} if workers > 0 else set())))
+    try:
+        cores = plan_run(out, counts, "cpu")
+        contended = plan_run(out, counts, "wall")
+    except ValueError as exc:
+        _fail(exc)
+    table = Table(title=f"predicted wall time (min) of {out} on N workers, a core each")
+    for c in ("stage", "measured (workers)", "serial", "tasks", "task CPU", *[f"N={n}" for n in counts], "floor"):
+        table.add_column(c)
+    for name, st in cores["stages"].items():
+        measured = f"{st['measured_s'] / 60:.1f}" + (f" ({st['measured_workers']})" if st["measured_workers"] else "")
+        table.add_row(name + (" (resumed)" if st["resumed"] else ""), measured, f"{st['serial_s'] / 60:.1f}",
+                      str(st["tasks"]), f"{st['task_s'] / 60:.1f}",
+                      *[f"{st['predicted_s'][str(n)] / 60:.1f}" for n in counts], f"{st['floor_s'] / 60:.1f}")
+    table.add_row("total", f"{cores['measured_total_s'] / 60:.1f}", "", "", "",
+                  *[f"{cores['predicted_total_s'][str(n)] / 60:.1f}" for n in counts],
+                  f"{cores['floor_total_s'] / 60:.1f}")
+    table.add_row("total, tasks as slow as measured", "", "", "", "",
+                  *[f"{contended['predicted_total_s'][str(n)] / 60:.1f}" for n in counts],
+                  f"{contended['floor_total_s'] / 60:.1f}")
+    console.print(table)
+    if cores["resumed_stages"]:
+        console.print(f"[yellow]note:[/yellow] {', '.join(cores['resumed_stages'])} resumed earlier work that "
+                      "their records do not time: the plan undercounts them.")
+    path = Path(out) / "plan.json"
+    write_json_atomic(path, {"cores": cores, "as_measured": contended})
+    console.print(f"wrote {path}")
 
 
 def _torch_threads() -> None:

@@ -1,0 +1,148 @@
+"""`excavrl reproduce --plan`: the wall time of a run on N workers, predicted from its own stage records.
+
+Every stage record (`<out>/stages/<stage>.json`) holds the stage's wall time and, for each
+map over tasks it ran (`runtime.executor.MapRecord`), every task's wall and CPU seconds
+in submission order, the CPUs each task asked for and the worker count it ran on. The
+model reads them as:
+
+    stage(N)  = serial + sum over its maps of [overhead + schedule(tasks, N // cpus)]
+    run(N)    = the stages in the pipeline's order (each waits for the one before) + report
+
+`serial` is the stage's time outside any map (in the driver: the encoders' training,
+dataset syncs, z_demo); it does not shrink with N. `schedule` is the greedy list
+schedule the executors follow: tasks start in submission order, each on the first free
+worker, at most N // cpus at once. A task lasts its CPU seconds divided by the CPUs it
+uses (`durations="cpu"`: a core of its own, the machine a cluster gives) or its measured
+wall seconds (`"wall"`: as contended as the run that recorded it). `overhead` is what the
+map took beyond its own schedule at the worker count it ran on (starting workers,
+imports, environments), measured, and counted only when the map runs more than one task
+at once (one worker runs the tasks in the driver). As N grows the run tends to its
+floor: serial time, overheads and each map's longest task.
+
+A stage that resumed kept an earlier run's work, which its record does not time: the
+plan says so and undercounts it. A run timed from scratch plans best.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+STAGE_ORDER = ("data", "encoders", "policies", "finetune", "evaluate", "filmstrips")
+DEFAULT_WORKERS = (1, 2, 8, 32, 128)
+
+
+@dataclass(frozen=True)
+class MapCost:
+    """One map of a stage: its tasks' durations (submission order), CPUs per task, and its measured overhead."""
+
+    description: str
+    task_s: tuple[float, ...]
+    cpus: float
+    overhead_s: float
+
+    def seconds(self, workers: int) -> float:
+        slots = max(1, math.floor(workers / self.cpus))
+        overhead = self.overhead_s if min(slots, len(self.task_s)) > 1 else 0.0
+        return overhead + schedule(self.task_s, slots)
+
+
+@dataclass(frozen=True)
+class StageCost:
+    name: str
+    serial_s: float
+    maps: tuple[MapCost, ...]
+    measured_wall_s: float
+    measured_workers: int | None
+    resumed: bool
+
+    def seconds(self, workers: int) -> float:
+        return self.serial_s + sum(m.seconds(workers) for m in self.maps)
+
+    def floor_s(self) -> float:
+        return self.serial_s + sum(m.overhead_s + max(m.task_s, default=0.0) for m in self.maps)
+
+
+def schedule(task_s, workers: int) -> float:
+    """The makespan of tasks started in order, each on the first free of `workers` workers."""
+    if workers < 1:
+        raise ValueError(f"workers={workers} must be >= 1.")
+    free = [0.0] * min(workers, max(1, len(task_s)))
+    end = 0.0
+    for d in task_s:
+        start = heapq.heappop(free)
+        end = max(end, start + d)
+        heapq.heappush(free, start + d)
+    return end
+
+
+def stage_costs(out: str | Path, durations: str = "cpu") -> tuple[list[StageCost], float]:
+    """The run's stages as costs (pipeline order) and its report's seconds, from `<out>`'s records."""
+    if durations not in ("cpu", "wall"):
+        raise ValueError(f"durations={durations!r}: valid are 'cpu' (a core per worker) and 'wall' (as measured).")
+    out = Path(out)
+    stages_dir = out / "stages"
+    if not stages_dir.is_dir():
+        raise ValueError(f"{out} holds no stage records ({stages_dir} is missing): run `excavrl reproduce --out "
+                         f"{out}` first, then plan from it.")
+    costs = []
+    for name in STAGE_ORDER:
+        path = stages_dir / f"{name}.json"
+        if not path.exists():
+            continue
+        rec = json.loads(path.read_text())
+        if "maps" not in rec:
+            raise ValueError(f"{path} was written before stage records timed their tasks: run the stage again "
+                             f"(remove {path} and its folder) to plan from it.")
+        maps = []
+        for m in rec["maps"]:
+            walls = [w or 0.0 for w in m["task_wall_s"]]
+            cpus = float(m.get("cpus_per_task") or 1)
+            if durations == "cpu":
+                task_s = [(c or 0.0) / cpus for c in m["task_cpu_s"]]
+            else:
+                task_s = walls
+            ran_on = max(1, math.floor(m["workers"] / cpus))
+            in_process = min(ran_on, len(walls)) <= 1
+            overhead = 0.0 if in_process else max(0.0, m["wall_s"] - schedule(walls, ran_on))
+            maps.append(MapCost(m["description"], tuple(task_s), cpus, overhead))
+        serial = max(0.0, rec["wall_s"] - sum(m["wall_s"] for m in rec["maps"]))
+        costs.append(StageCost(name, serial, tuple(maps), rec["wall_s"], rec.get("workers"), bool(rec.get("resumed"))))
+    if not costs:
+        raise ValueError(f"{stages_dir} holds no stage records of {', '.join(STAGE_ORDER)}.")
+    report_s = 0.0
+    results = out / "results.json"
+    if results.exists():
+        wall = json.loads(results.read_text()).get("wall_time_s", {})
+        if "total" in wall and "total_before_report" in wall:
+            report_s = max(0.0, wall["total"] - wall["total_before_report"])
+    return costs, report_s
+
+
+def plan_run(out: str | Path, workers: tuple[int, ...] = DEFAULT_WORKERS, durations: str = "cpu") -> dict:
+    """Predicted wall seconds of the run at `out` on each worker count, per stage and in total.
+
+    Beside each stage: what it measured (and on how many workers), its serial part, its
+    task count and CPU seconds, and its floor (N unbounded).
+    """
+    if not workers or min(workers) < 1:
+        raise ValueError(f"workers={workers}: give one or more worker counts >= 1.")
+    costs, report_s = stage_costs(out, durations)
+    stages = {}
+    for c in costs:
+        stages[c.name] = {
+            "measured_s": c.measured_wall_s, "measured_workers": c.measured_workers, "resumed": c.resumed,
+            "serial_s": c.serial_s, "tasks": sum(len(m.task_s) for m in c.maps),
+            "task_s": sum(sum(m.task_s) for m in c.maps), "floor_s": c.floor_s(),
+            "predicted_s": {str(n): c.seconds(n) for n in workers}}
+    stages["report"] = {"measured_s": report_s, "measured_workers": None, "resumed": False, "serial_s": report_s,
+                        "tasks": 0, "task_s": 0.0, "floor_s": report_s,
+                        "predicted_s": {str(n): report_s for n in workers}}
+    total = {str(n): sum(s["predicted_s"][str(n)] for s in stages.values()) for n in workers}
+    return {"out": str(out), "durations": durations, "workers": list(workers), "stages": stages,
+            "predicted_total_s": total, "measured_total_s": sum(s["measured_s"] for s in stages.values()),
+            "floor_total_s": sum(s["floor_s"] for s in stages.values()),
+            "resumed_stages": [n for n, s in stages.items() if s["resumed"]]}
