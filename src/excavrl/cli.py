@@ -476,7 +476,8 @@ def _print_plan(out: str, workers: int) -> None:
     except ValueError as exc:
         _fail(exc)
     table = Table(title=f"predicted wall time (min) of {out} on N workers, a core each")
-    for c in ("stage", "measured (workers)", "serial", "tasks", "task CPU", *[f"N={n}" for n in counts], "floor"):
+    table.add_column("stage", no_wrap=True)
+    for c in ("measured (workers)", "serial", "tasks", "task CPU", *[f"N={n}" for n in counts], "floor"):
         table.add_column(c)
     for name, st in cores["stages"].items():
         measured = f"{st['measured_s'] / 60:.1f}" + (f" ({st['measured_workers']})" if st["measured_workers"] else "")
