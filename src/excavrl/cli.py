@@ -475,22 +475,22 @@ def _print_plan(out: str, workers: int) -> None:
         contended = plan_run(out, counts, "wall")
     except ValueError as exc:
         _fail(exc)
-    table = Table(title=f"predicted wall time (min) of {out} on N workers, a core each")
+    table = Table(title=f"{out}: wall time in minutes, measured and predicted on N workers (a core each)")
     table.add_column("stage", no_wrap=True)
-    for c in ("measured (workers)", "serial", "tasks", "task CPU", *[f"N={n}" for n in counts], "floor"):
-        table.add_column(c)
+    for c in ("tasks", "measured", *[f"N={n}" for n in counts], "floor"):
+        table.add_column(c, justify="right")
     for name, st in cores["stages"].items():
         measured = f"{st['measured_s'] / 60:.1f}" + (f" ({st['measured_workers']})" if st["measured_workers"] else "")
-        table.add_row(name + (" (resumed)" if st["resumed"] else ""), measured, f"{st['serial_s'] / 60:.1f}",
-                      str(st["tasks"]), f"{st['task_s'] / 60:.1f}",
+        table.add_row(name + (" (resumed)" if st["resumed"] else ""), str(st["tasks"]), measured,
                       *[f"{st['predicted_s'][str(n)] / 60:.1f}" for n in counts], f"{st['floor_s'] / 60:.1f}")
-    table.add_row("total", f"{cores['measured_total_s'] / 60:.1f}", "", "", "",
+    table.add_row("total", "", f"{cores['measured_total_s'] / 60:.1f}",
                   *[f"{cores['predicted_total_s'][str(n)] / 60:.1f}" for n in counts],
                   f"{cores['floor_total_s'] / 60:.1f}")
-    table.add_row("total, tasks as slow as measured", "", "", "", "",
-                  *[f"{contended['predicted_total_s'][str(n)] / 60:.1f}" for n in counts],
+    table.add_row("as measured", "", "", *[f"{contended['predicted_total_s'][str(n)] / 60:.1f}" for n in counts],
                   f"{contended['floor_total_s'] / 60:.1f}")
     console.print(table)
+    console.print("measured: the run's own time (its workers); floor: N unbounded; 'as measured': tasks as slow as "
+                  "the run's (a contended machine) instead of a core each. Per stage: <out>/plan.json.")
     if cores["resumed_stages"]:
         console.print(f"[yellow]note:[/yellow] {', '.join(cores['resumed_stages'])} resumed earlier work that "
                       "their records do not time: the plan undercounts them.")
