@@ -51,6 +51,7 @@ def test_a_stage_is_its_serial_part_plus_each_maps_overhead_and_schedule(tmp_pat
     assert wall["stages"]["report"]["predicted_s"]["8"] == 2.0
     assert wall["predicted_total_s"]["2"] == wall["measured_total_s"] == 28.0
     assert wall["floor_total_s"] == 3 + 1 + 2 + 10 + 4 + 2
+    assert wall["task_wall_over_cpu"] == pytest.approx((8 + 8) / (6 + 16))
     cores = plan_run(out, (1, 4), "cpu")  # a core per worker: a task lasts its CPU seconds over its CPUs
     assert cores["stages"]["data"]["predicted_s"] == {"1": 3 + 6.0, "4": 3 + 1 + 1.5}
     assert cores["stages"]["policies"]["predicted_s"] == {"1": 8.0, "4": 4.0}

@@ -490,7 +490,11 @@ def _print_plan(out: str, workers: int) -> None:
                   f"{contended['floor_total_s'] / 60:.1f}")
     console.print(table)
     console.print("measured: the run's own time (its workers); floor: N unbounded; 'as measured': tasks as slow as "
-                  "the run's (a contended machine) instead of a core each. Per stage: <out>/plan.json.")
+                  "the run's instead of a core each. Per stage: <out>/plan.json.")
+    ratio = cores["task_wall_over_cpu"]
+    if ratio is not None and ratio > 1.15:
+        console.print(f"[yellow]note:[/yellow] the run's tasks took {ratio:.2f}x their CPU time (a busy machine): "
+                      "its measured times are longer than a core each would give.")
     if cores["resumed_stages"]:
         console.print(f"[yellow]note:[/yellow] {', '.join(cores['resumed_stages'])} resumed earlier work that "
                       "their records do not time: the plan undercounts them.")

@@ -122,6 +122,11 @@ def stage_costs(out: str | Path, durations: str = "cpu") -> tuple[list[StageCost
     return costs, report_s
 
 
+def _maps(out: Path) -> list[dict]:
+    return [m for name in STAGE_ORDER if (p := Path(out) / "stages" / f"{name}.json").exists()
+            for m in json.loads(p.read_text()).get("maps", [])]
+
+
 def plan_run(out: str | Path, workers: tuple[int, ...] = DEFAULT_WORKERS, durations: str = "cpu") -> dict:
     """Predicted wall seconds of the run at `out` on each worker count, per stage and in total.
 
@@ -142,7 +147,11 @@ def plan_run(out: str | Path, workers: tuple[int, ...] = DEFAULT_WORKERS, durati
                         "tasks": 0, "task_s": 0.0, "floor_s": report_s,
                         "predicted_s": {str(n): report_s for n in workers}}
     total = {str(n): sum(s["predicted_s"][str(n)] for s in stages.values()) for n in workers}
+    walls = sum(sum(w or 0.0 for w in m["task_wall_s"]) for m in _maps(out))
+    cpus = sum(sum(c or 0.0 for c in m["task_cpu_s"]) for m in _maps(out))
     return {"out": str(out), "durations": durations, "workers": list(workers), "stages": stages,
+            # 1 when every task had a core to itself; 2 when tasks ran at half speed (a busy machine)
+            "task_wall_over_cpu": walls / cpus if cpus else None,
             "predicted_total_s": total, "measured_total_s": sum(s["measured_s"] for s in stages.values()),
             "floor_total_s": sum(s["floor_s"] for s in stages.values()),
             "resumed_stages": [n for n, s in stages.items() if s["resumed"]]}
