@@ -79,7 +79,8 @@ def test_the_cli_prints_the_plan_and_writes_it(tmp_path):
     out = _run(tmp_path, {"data": _record(8.0, [_map([2.0] * 4, [1.5] * 4, 5.0)])})
     result = CliRunner().invoke(app, ["reproduce", "--plan", "--out", str(out), "--workers", "3"])
     assert result.exit_code == 0, result.output
-    assert "predicted wall time" in result.output and "data" in result.output
+    assert "measured and predicted on N workers" in " ".join(result.output.split()) and "data" in result.output
+    assert "took 1.33x their CPU time" in " ".join(result.output.split())  # 2 s tasks of 1.5 s CPU
     saved = json.loads((out / "plan.json").read_text())
     assert saved["cores"]["workers"] == [1, 2, 3, 8, 32, 128]
     assert saved["cores"]["stages"]["data"]["predicted_s"]["3"] == 3 + 1 + 3.0  # 1.5 1.5 | 1.5 ... on 3
