@@ -215,3 +215,68 @@ def test_checkpoint_spec_keys_trials_to_the_weights(tmp_path):
     assert checkpoint_spec(step_dir(tmp_path, 1), [0.5])["weights"] == first["weights"]
     save_run_checkpoint(tmp_path, 2, {"w": torch.ones(3)}, {"algo": "bc"})  # newer weights: another policy
     assert checkpoint_spec(tmp_path, [0.5])["weights"] != first["weights"]
+
+
+def test_evaluate_cells_starts_the_first_trials_of_every_cell_before_the_rest(monkeypatch):
+    from excavrl.experiments import evaluate as ev
+
+    ran = []
+
+    def fake_trial(task):
+        terrain, spec, seed = task
+        ran.append((spec["name"], seed))
+        return {"terrain": terrain, "seed": seed, "policy": spec["name"], "train_seed": None}
+
+    monkeypatch.setattr(ev, "_trial", fake_trial)
+    cells = {"a": ("sand", {"name": "a"}, 0), "b": ("sand", {"name": "b"}, 0)}
+    out = ev.evaluate_cells(cells, [7, 8, 9], workers=1, first=1)
+    assert ran == [("a", 7), ("b", 7), ("a", 8), ("a", 9), ("b", 8), ("b", 9)]
+    assert [t["seed"] for t in out["a"]] == [7, 8, 9] and {t["policy"] for t in out["b"]} == {"b"}
+    assert out == ev.evaluate_cells(cells, [7, 8, 9], workers=1)  # the order changes nothing else
+
+
+def test_summarize_evaluation_places_logged_trials_in_their_cells_while_a_run_evaluates(tmp_path):
+    import dataclasses
+
+    import torch
+    from typer.testing import CliRunner
+
+    from excavrl.cli import app
+    from excavrl.experiments.evaluate import _trial_key, checkpoint_spec, eval_seeds
+    from excavrl.experiments.reproduce import summarize_evaluation
+    from excavrl.learning.checkpoint import save_run_checkpoint
+
+    cfg = dataclasses.replace(PRESETS["tiny"], eval_trials=2)
+    (tmp_path / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "versions": {}}))
+    iql = tmp_path / "policies" / "iql" / "sand" / "seed0"
+    save_run_checkpoint(iql, 1, {"w": torch.zeros(2)}, {"algo": "iql"})
+    old = checkpoint_spec(iql, [0.5])
+    save_run_checkpoint(iql, 2, {"w": torch.ones(2)}, {"algo": "iql"})  # retrained: old trials no longer count
+    spec = checkpoint_spec(iql, [0.5])
+    vd = {"kind": "baseline", "name": "vertical_downward"}
+    s0, s1 = eval_seeds(2)
+
+    def trial(terrain, spec, seed, ret):
+        return {"task_key": _trial_key((terrain, spec, seed)), "terrain": terrain, "seed": seed, "train_seed": None,
+                "return": ret, "success": True, "jammed": False, "steps": 10, "duration_s": 1.0,
+                "mean_contact_force_N": 5.0, "max_contact_force_N": 9.0, "unstable": False}
+
+    rows = [trial("sand", vd, s0, -1.0), trial("sand", vd, s1, -3.0), trial("sand", spec, s0, -2.0),
+            trial("sand", old, s1, -50.0), trial("sand", spec, s1 + 100, -60.0),  # stale weights; not an eval seed
+            trial("wood_blocks", {"kind": "demonstrator", "name": "scripted"}, s0, -4.0)]
+    (tmp_path / "evaluate").mkdir()
+    (tmp_path / "evaluate" / "trials.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"torn')
+    summary = summarize_evaluation(tmp_path)
+    cells = summary["cells"]
+    assert cells["sand"]["vertical_downward"]["n"] == 2 and cells["sand"]["vertical_downward"]["return_mean"] == -2.0
+    assert cells["sand"]["iql"]["n"] == 1 and cells["sand"]["iql"]["return_mean"] == -2.0
+    assert cells["wood_blocks"]["demos_scripted"]["n"] == 1
+    assert list(cells["sand"]) == ["vertical_downward", "iql"]  # in the tables' method order
+    # tiny: sand (vd, 2 demonstrators, 5 learned methods x 1 seed) + wood blocks (vd, general x2), 2 trials each
+    assert summary["trials"] == 4 and summary["trials_expected"] == 2 * (8 + 3)
+    result = CliRunner().invoke(app, ["reproduce", "--summarize", "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    assert "4 of 22 trials" in " ".join(result.output.split())
+    assert json.loads((tmp_path / "evaluation_summary.json").read_text())["trials"] == 4
+    with pytest.raises(ValueError, match="no reproduction's config.json"):
+        summarize_evaluation(tmp_path / "evaluate")

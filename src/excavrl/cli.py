@@ -426,6 +426,9 @@ def reproduce(
     plan: Annotated[bool, typer.Option(
         "--plan", help="Run nothing: predict the wall time of the run in --out on 1, 2, 8, 32, 128 (and --workers) "
                        "workers from its stage records.")] = False,
+    summarize: Annotated[bool, typer.Option(
+        "--summarize", help="Run nothing: the cell statistics of the trials the run in --out has evaluated so far "
+                            "(while it runs, or after it was cut short).")] = False,
 ) -> None:
     """Reproduce the paper in simulation: datasets, encoders, BC/IQL, fine-tuning, evaluation, report."""
     from pathlib import Path
@@ -436,6 +439,9 @@ def reproduce(
 
     if plan:
         _print_plan(out, workers)
+        return
+    if summarize:
+        _print_summary(out)
         return
     try:
         cfg = get_preset(preset)
@@ -460,6 +466,32 @@ def reproduce(
         table.add_row(c["claim"], c["measured"], c["verdict"])
     console.print(table)
     console.print(f"wall time {pipe.wall.get('total', 0):.0f} s; report: {Path(out) / 'report.html'}")
+
+
+def _print_summary(out: str) -> None:
+    """`reproduce --summarize`: the evaluation so far as a table, written to <out>/evaluation_summary.json too."""
+    from pathlib import Path
+
+    from .experiments.reproduce import summarize_evaluation
+    from .runtime.provenance import write_json_atomic
+
+    try:
+        summary = summarize_evaluation(out)
+    except ValueError as exc:
+        _fail(exc)
+    table = Table(title=f"{out}: {summary['trials']} of {summary['trials_expected']} trials evaluated "
+                        f"({summary['preset']} preset)")
+    for c in ("terrain", "method", "n", "return mean +- std", "success", "jams", "duration (s)"):
+        table.add_column(c)
+    for terrain, row in summary["cells"].items():
+        for method, st in row.items():
+            dur = "-" if st["duration_mean_s"] is None else f"{st['duration_mean_s']:.1f}"
+            table.add_row(terrain, method, str(st["n"]), f"{st['return_mean']:.1f} +- {st['return_std']:.1f}",
+                          f"{st['success_rate']:.2f}", str(st["n_jammed"]), dur)
+    console.print(table)
+    path = Path(out) / "evaluation_summary.json"
+    write_json_atomic(path, summary)
+    console.print(f"wrote {path}")
 
 
 def _print_plan(out: str, workers: int) -> None:

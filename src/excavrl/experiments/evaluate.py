@@ -92,7 +92,7 @@ def evaluate(terrain: str, spec: dict, seeds: list[int], workers: int, descripti
 
 
 def evaluate_cells(cells: dict, seeds: list[int], workers: int, description: str = "evaluate",
-                   log: str | Path | None = None) -> dict:
+                   log: str | Path | None = None, first: int = 0) -> dict:
     """Every trial of many cells in one worker pool: {name: (terrain, spec, train_seed)} -> {name: trials}.
 
     One pool for all: workers stay busy across cells (a pool per cell of 3 trials on 2
@@ -101,14 +101,28 @@ def evaluate_cells(cells: dict, seeds: list[int], workers: int, description: str
     there and a rerun runs only the trials it lacks: an evaluation of an hour or more
     survives a kill. A trial is keyed by its terrain, policy spec (checkpoint path, weights
     hash and z_demo included) and seed, so a trial of another policy is never taken for this one.
+
+    `first` > 0 starts the first `first` seeds of every cell before the others: an
+    evaluation cut short (or summarized while it runs: `reproduce --summarize`) then has
+    every cell with some trials, not some cells complete and others empty. The trials
+    and the result do not depend on it.
     """
     tasks = [(terrain, spec, s) for terrain, spec, _ in cells.values() for s in seeds]
-    if log is None:
-        trials = run_tasks(_trial, tasks, workers, description, start_method="forkserver")
+    if first > 0:  # a stable sort: cell order kept within each pass
+        rank = {s: int(i >= first) for i, s in enumerate(seeds)}
+        order = sorted(range(len(tasks)), key=lambda i: rank[tasks[i][2]])
     else:
-        rows = run_resumable(_logged_trial, tasks, _trial_key, Path(log), lambda row: True, workers, description,
+        order = list(range(len(tasks)))
+    ordered = [tasks[i] for i in order]
+    if log is None:
+        done = run_tasks(_trial, ordered, workers, description, start_method="forkserver")
+    else:
+        rows = run_resumable(_logged_trial, ordered, _trial_key, Path(log), lambda row: True, workers, description,
                              start_method="forkserver")
-        trials = [{k: v for k, v in row.items() if k != "task_key"} for row in rows]
+        done = [{k: v for k, v in row.items() if k != "task_key"} for row in rows]
+    trials = [None] * len(tasks)
+    for i, trial in zip(order, done, strict=True):
+        trials[i] = trial
     out, i = {}, 0
     for name, (_, _, train_seed) in cells.items():
         out[name] = [{**t, "train_seed": train_seed} for t in trials[i:i + len(seeds)]]

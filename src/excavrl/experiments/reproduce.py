@@ -40,6 +40,9 @@ from ..runtime.parallel import default_workers, run_tasks, torch_threads
 from ..runtime.provenance import CPUShare, TreeMemory, versions, write_json_atomic
 from ..terrains import get_terrain
 
+# The evaluation starts this many trials of every cell before the rest of any cell, so a
+# run summarized while it evaluates (`summarize_evaluation`) has every cell measured.
+FIRST_TRIALS = 3
 METHODS = ("vertical_downward", "demos_scripted", "demos_teleop", "bc", "iql", "iql_finetuned", "general",
            "general_finetuned")
 
@@ -357,7 +360,7 @@ class Pipeline:
                         runs[(terrain, method, s)] = (terrain, checkpoint_spec(self._policy_dir(method, dir_terrain, s),
                                                                                z), s)
             trials = evaluate_cells(runs, eval_seeds(c.eval_trials), self.workers, "evaluate (every cell)",
-                                    log=folder / "trials.jsonl")
+                                    log=folder / "trials.jsonl", first=FIRST_TRIALS)
             cells: dict = {terrain: {} for terrain in c.training_terrains + c.held_out_terrains}
             for (terrain, method, _), tr in trials.items():  # seeds of one method in order: seed 0's trials first
                 cells[terrain].setdefault(method, []).extend(tr)
@@ -462,6 +465,73 @@ class Pipeline:
             raise ValueError(f"{self.out} holds a run of the {held!r} preset; running {self.cfg.preset!r} there "
                              f"would clear its stages. Give --out a new folder (or delete {self.out} to start "
                              f"over).")
+
+
+def summarize_evaluation(out: str | Path) -> dict:
+    """Cell statistics of the trials `<out>/evaluate/trials.jsonl` holds so far: of a run still
+    evaluating, or one cut short. Runs nothing.
+
+    A logged trial is placed by its key (terrain, policy spec, seed): a checkpoint's method
+    and training seed come from its folder in the run (`policies/<method>/<terrain>/seed<S>`,
+    `finetune/...`). Only the config's evaluation seeds count, and a checkpoint's trials only
+    while they are of its current weights (a retrained policy's older trials are left out).
+    Returns {"preset", "trials", "trials_expected", "cells": {terrain: {method: cell stats}}}.
+    """
+    from ..runtime.episode_log import read_log
+    from .evaluate import checkpoint_spec, eval_seeds
+    from .stats import cell_stats
+
+    out = Path(out).resolve()
+    try:
+        cfg = ReproduceConfig(**json.loads((out / "config.json").read_text())["config"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{out} holds no reproduction's config.json ({exc}): give --out the folder of a run "
+                         "started by `excavrl reproduce`.") from None
+    seeds = set(eval_seeds(cfg.eval_trials))
+    weights: dict[str, str | None] = {}
+
+    def current(path: str) -> str | None:
+        if path not in weights:
+            try:
+                weights[path] = checkpoint_spec(path, None)["weights"]
+            except (OSError, ValueError):
+                weights[path] = None  # not trained (yet), or removed
+        return weights[path]
+
+    cells: dict = {}
+    rows = read_log(out / "evaluate" / "trials.jsonl")
+    for key, row in rows.items():
+        terrain, spec, seed = json.loads(key)
+        if seed not in seeds:
+            continue
+        train_seed = None
+        if spec["kind"] == "baseline":
+            method = spec["name"]
+        elif spec["kind"] == "demonstrator":
+            method = f"demos_{spec['name']}"
+        else:
+            try:
+                parts = Path(spec["path"]).resolve().relative_to(out).parts
+            except ValueError:
+                continue  # a checkpoint of another run
+            if len(parts) != 4 or parts[0] not in ("policies", "finetune") or not parts[3].startswith("seed"):
+                continue
+            if current(spec["path"]) != spec.get("weights"):
+                continue
+            method, train_seed = parts[1], int(parts[3].removeprefix("seed"))
+        trial = {k: v for k, v in row.items() if k != "task_key"}
+        cells.setdefault(terrain, {}).setdefault(method, []).append({**trial, "train_seed": train_seed})
+    per_terrain = len(cfg.train_seeds)
+    demos = 2 if cfg.teleop_episodes else 1
+    expected = cfg.eval_trials * (len(cfg.training_terrains) * (1 + demos + 5 * per_terrain)
+                                  + len(cfg.held_out_terrains) * (1 + 2 * per_terrain))
+    ordered = {t: {m: cell_stats(sorted(tr, key=lambda t: (t["train_seed"] or 0, t["seed"])))
+                   for m, tr in sorted(row.items(), key=lambda kv: METHODS.index(kv[0])
+                                       if kv[0] in METHODS else len(METHODS))}
+               for t, row in cells.items()}
+    return {"preset": cfg.preset, "out": str(out), "trials": sum(c["n"] for r in ordered.values()
+                                                                for c in r.values()),
+            "trials_expected": expected, "cells": ordered}
 
 
 def _episodes_of(out: Path, seeds: dict, terrain: str, source: str | None = None) -> list:
