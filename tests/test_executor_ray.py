@@ -128,3 +128,17 @@ def test_the_tiny_pipeline_gives_the_same_weights_and_trials_on_the_local_pool_a
     assert len(local_weights) >= 10 and any("finetune" in k for k in local_weights)
     assert ray_weights == local_weights
     assert ray_cells == local_cells and local_cells["sand"]["iql_finetuned"]["n"] == 1
+
+
+def test_the_cli_runs_on_ray(cluster, tmp_path):
+    from typer.testing import CliRunner
+
+    from excavrl.cli import app
+
+    out = tmp_path / "vd.json"
+    result = CliRunner().invoke(app, ["evaluate", "--policy", "vertical_downward", "--terrain", "sand",
+                                      "--episodes", "2", "--executor", "ray", "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    trials = json.loads(out.read_text())["trials"]
+    assert [t["seed"] for t in trials] == [5_000_000, 5_000_001]
+    assert ray.is_initialized()  # the command joined the module's cluster and left it running
