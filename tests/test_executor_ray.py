@@ -128,6 +128,13 @@ def test_the_tiny_pipeline_gives_the_same_weights_and_trials_on_the_local_pool_a
     assert len(local_weights) >= 10 and any("finetune" in k for k in local_weights)
     assert ray_weights == local_weights
     assert ray_cells == local_cells and local_cells["sand"]["iql_finetuned"]["n"] == 1
+    # Every stage's record times its tasks: the cost model at the run's own worker count gives back its time.
+    from excavrl.experiments.plan import plan_run
+
+    plan = plan_run(tmp_path / "ray", (2,), "wall")
+    assert plan["stages"]["evaluate"]["tasks"] == 8 and plan["stages"]["policies"]["tasks"] == 3
+    for name, st in plan["stages"].items():
+        assert st["predicted_s"]["2"] == pytest.approx(st["measured_s"], rel=0.05, abs=0.5), name
 
 
 def test_the_cli_runs_on_ray(cluster, tmp_path):

@@ -24,12 +24,10 @@ def _map(walls, cpus, map_wall, workers=2, cpus_per_task=1):
             "wall_s": map_wall, "task_wall_s": walls, "task_cpu_s": cpus}
 
 
-def _run(tmp_path, records: dict, total=None):
+def _run(tmp_path, records: dict):
     (tmp_path / "stages").mkdir()
     for name, rec in records.items():
         (tmp_path / "stages" / f"{name}.json").write_text(json.dumps(rec))
-    if total:
-        (tmp_path / "results.json").write_text(json.dumps({"wall_time_s": total}))
     return tmp_path
 
 
@@ -40,7 +38,8 @@ def test_a_stage_is_its_serial_part_plus_each_maps_overhead_and_schedule(tmp_pat
         "encoders": _record(10.0, []),  # all in the driver
         # trainings of 2 CPUs each: on 2 workers they ran one at a time, 2 x 4 s
         "policies": _record(8.0, [_map([4.0, 4.0], [8.0, 8.0], 8.0, cpus_per_task=2)]),
-    }, total={"total_before_report": 26.0, "total": 28.0})
+        "report": _record(2.0, [], workers=None),
+    })
     wall = plan_run(out, (1, 2, 4, 8), "wall")
     data = wall["stages"]["data"]
     assert data["serial_s"] == 3.0 and data["tasks"] == 4

@@ -6,10 +6,10 @@ in submission order, the CPUs each task asked for and the worker count it ran on
 model reads them as:
 
     stage(N)  = serial + sum over its maps of [overhead + schedule(tasks, N // cpus)]
-    run(N)    = the stages in the pipeline's order (each waits for the one before) + report
+    run(N)    = the stages in the pipeline's order, each waiting for the one before
 
 `serial` is the stage's time outside any map (in the driver: the encoders' training,
-dataset syncs, z_demo); it does not shrink with N. `schedule` is the greedy list
+dataset syncs, z_demo, the whole report); it does not shrink with N. `schedule` is the greedy list
 schedule the executors follow: tasks start in submission order, each on the first free
 worker, at most N // cpus at once. A task lasts its CPU seconds divided by the CPUs it
 uses (`durations="cpu"`: a core of its own, the machine a cluster gives) or its measured
@@ -31,7 +31,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-STAGE_ORDER = ("data", "encoders", "policies", "finetune", "evaluate", "filmstrips")
+STAGE_ORDER = ("data", "encoders", "policies", "finetune", "evaluate", "filmstrips", "report")
 DEFAULT_WORKERS = (1, 2, 8, 32, 128)
 
 
@@ -79,8 +79,8 @@ def schedule(task_s, workers: int) -> float:
     return end
 
 
-def stage_costs(out: str | Path, durations: str = "cpu") -> tuple[list[StageCost], float]:
-    """The run's stages as costs (pipeline order) and its report's seconds, from `<out>`'s records."""
+def stage_costs(out: str | Path, durations: str = "cpu") -> list[StageCost]:
+    """The run's stages as costs, in the pipeline's order (the report last), from `<out>`'s records."""
     if durations not in ("cpu", "wall"):
         raise ValueError(f"durations={durations!r}: valid are 'cpu' (a core per worker) and 'wall' (as measured).")
     out = Path(out)
@@ -113,13 +113,7 @@ def stage_costs(out: str | Path, durations: str = "cpu") -> tuple[list[StageCost
         costs.append(StageCost(name, serial, tuple(maps), rec["wall_s"], rec.get("workers"), bool(rec.get("resumed"))))
     if not costs:
         raise ValueError(f"{stages_dir} holds no stage records of {', '.join(STAGE_ORDER)}.")
-    report_s = 0.0
-    results = out / "results.json"
-    if results.exists():
-        wall = json.loads(results.read_text()).get("wall_time_s", {})
-        if "total" in wall and "total_before_report" in wall:
-            report_s = max(0.0, wall["total"] - wall["total_before_report"])
-    return costs, report_s
+    return costs
 
 
 def _maps(out: Path) -> list[dict]:
@@ -135,7 +129,7 @@ def plan_run(out: str | Path, workers: tuple[int, ...] = DEFAULT_WORKERS, durati
     """
     if not workers or min(workers) < 1:
         raise ValueError(f"workers={workers}: give one or more worker counts >= 1.")
-    costs, report_s = stage_costs(out, durations)
+    costs = stage_costs(out, durations)
     stages = {}
     for c in costs:
         stages[c.name] = {
@@ -143,9 +137,6 @@ def plan_run(out: str | Path, workers: tuple[int, ...] = DEFAULT_WORKERS, durati
             "serial_s": c.serial_s, "tasks": sum(len(m.task_s) for m in c.maps),
             "task_s": sum(sum(m.task_s) for m in c.maps), "floor_s": c.floor_s(),
             "predicted_s": {str(n): c.seconds(n) for n in workers}}
-    stages["report"] = {"measured_s": report_s, "measured_workers": None, "resumed": False, "serial_s": report_s,
-                        "tasks": 0, "task_s": 0.0, "floor_s": report_s,
-                        "predicted_s": {str(n): report_s for n in workers}}
     total = {str(n): sum(s["predicted_s"][str(n)] for s in stages.values()) for n in workers}
     walls = sum(sum(w or 0.0 for w in m["task_wall_s"]) for m in _maps(out))
     cpus = sum(sum(c or 0.0 for c in m["task_cpu_s"]) for m in _maps(out))

@@ -445,8 +445,13 @@ class Pipeline:
         self.evaluate()
         films = self.filmstrips()["outputs"]
         self.wall["total_before_report"] = time.perf_counter() - t0
+        t_report = time.perf_counter()
         rep = self.report(films)
         self.wall["total"] = time.perf_counter() - t0
+        # The report's time, for the cost model (experiments.plan): it runs in the driver, after every stage.
+        write_json_atomic(self.out / "stages" / "report.json",
+                          {"wall_s": time.perf_counter() - t_report, "workers": self.workers, "resumed": False,
+                           "maps": []})
         return rep
 
     def _refuse_another_preset(self) -> None:
