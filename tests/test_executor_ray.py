@@ -17,6 +17,9 @@ from test_executor import kill_driver_then_rerun  # noqa: E402
 from excavrl.runtime.executor import LocalExecutor, RayExecutor, record_tasks, use_executor  # noqa: E402
 from excavrl.runtime.parallel import run_tasks  # noqa: E402
 
+# One test process runs the whole module (`--dist loadgroup`): one Ray cluster, not one per process.
+pytestmark = pytest.mark.xdist_group("ray")
+
 
 @pytest.fixture(scope="module")
 def cluster():
