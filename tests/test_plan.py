@@ -36,8 +36,8 @@ def test_a_stage_is_its_serial_part_plus_each_maps_overhead_and_schedule(tmp_pat
         # 4 tasks of 2 s wall (1.5 s CPU) on 2 workers took 5 s: 1 s of overhead; 3 s more in the driver
         "data": _record(8.0, [_map([2.0] * 4, [1.5] * 4, 5.0)]),
         "encoders": _record(10.0, []),  # all in the driver
-        # trainings of 2 CPUs each: on 2 workers they ran one at a time, 2 x 4 s
-        "policies": _record(8.0, [_map([4.0, 4.0], [8.0, 8.0], 8.0, cpus_per_task=2)]),
+        # trainings of 2 CPUs each: on 2 CPUs they ran one at a time, 2 x 4 s
+        "policies": _record(8.0, [_map([4.0, 4.0], [8.0, 8.0], 8.0, workers=1, cpus_per_task=2)]),
         "report": _record(2.0, [], workers=None),
     })
     wall = plan_run(out, (1, 2, 4, 8), "wall")

@@ -2,7 +2,7 @@
 
 Every stage record (`<out>/stages/<stage>.json`) holds the stage's wall time and, for each
 map over tasks it ran (`runtime.executor.MapRecord`), every task's wall and CPU seconds
-in submission order, the CPUs each task asked for and the worker count it ran on. The
+in submission order, the CPUs each task asked for and how many tasks it ran at once. The
 model reads them as:
 
     stage(N)  = serial + sum over its maps of [overhead + schedule(tasks, N // cpus)]
@@ -14,7 +14,7 @@ schedule the executors follow: tasks start in submission order, each on the firs
 worker, at most N // cpus at once. A task lasts its CPU seconds divided by the CPUs it
 uses (`durations="cpu"`: a core of its own, the machine a cluster gives) or its measured
 wall seconds (`"wall"`: as contended as the run that recorded it). `overhead` is what the
-map took beyond its own schedule at the worker count it ran on (starting workers,
+map took beyond its own schedule at the concurrency it ran at (starting workers,
 imports, environments), measured, and counted only when the map runs more than one task
 at once (one worker runs the tasks in the driver). As N grows the run tends to its
 floor: serial time, overheads and each map's longest task.
@@ -105,7 +105,7 @@ def stage_costs(out: str | Path, durations: str = "cpu") -> list[StageCost]:
                 task_s = [(c or 0.0) / cpus for c in m["task_cpu_s"]]
             else:
                 task_s = walls
-            ran_on = max(1, math.floor(m["workers"] / cpus))
+            ran_on = max(1, m["workers"])  # how many of its tasks it ran at once (at most)
             in_process = min(ran_on, len(walls)) <= 1
             overhead = 0.0 if in_process else max(0.0, m["wall_s"] - schedule(walls, ran_on))
             maps.append(MapCost(m["description"], tuple(task_s), cpus, overhead))

@@ -142,8 +142,8 @@ class MapRecord:
 
     description: str
     executor: str
-    workers: int
-    cpus_per_task: float
+    workers: int  # tasks at once, at most
+    cpus_per_task: float  # CPUs each task asked for
     wall_s: float = 0.0
     task_wall_s: list = field(default_factory=list)
     task_cpu_s: list = field(default_factory=list)
