@@ -5,6 +5,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+from contextlib import contextmanager
 
 # Headless rendering by default (MuJoCo reads this when it is first imported).
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -43,8 +44,33 @@ def _write_report(json_path: str | None, report: dict) -> None:
 
 
 def _fail(exc: Exception) -> None:
-    console.print(f"[red]error:[/red] {exc}")
+    console.print(f"[red]error:[/red] {escape(str(exc))}")  # a message's [brackets] are not markup
     raise typer.Exit(2)
+
+
+WORKERS_HELP = "Tasks at once (default: the CPUs this process may use; with --executor ray, the cluster's CPUs)."
+ExecutorOption = Annotated[str | None, typer.Option(
+    "--executor", help="Where the tasks run: local (worker processes here) | ray (a Ray cluster; needs "
+                       "excavrl[ray]). Default: $EXCAVRL_EXECUTOR, else local.")]
+AddressOption = Annotated[str | None, typer.Option(
+    "--address", help="With --executor ray: the cluster's head, HOST:PORT, or 'auto' (this node's cluster). "
+                      "Default: $RAY_ADDRESS, else a new cluster of this machine.")]
+
+
+@contextmanager
+def _executor(kind: str | None, address: str | None):
+    """Run the block's tasks on the executor asked for; a worker's death ends the command with its message."""
+    from .runtime.executor import ExecutorError, WorkerDied, make_executor, use_executor
+
+    try:
+        ex = make_executor(kind, address)
+    except ExecutorError as exc:
+        _fail(exc)
+    try:
+        with use_executor(ex, close=True):
+            yield ex
+    except WorkerDied as exc:
+        _fail(exc)
 
 
 @app.command()
@@ -74,7 +100,9 @@ def check_sim_cmd(
     episodes: Annotated[int, typer.Option(help="Episodes per policy per terrain.")] = 20,
     random_episodes: Annotated[int, typer.Option(help="Random-action episodes in total.")] = 200,
     terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all'.")] = "all",
-    workers: Annotated[int, typer.Option(help="Worker processes (default: CPU cores).")] = 0,
+    workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
+    executor: ExecutorOption = None,
+    address: AddressOption = None,
     json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
 ) -> None:
     """Measure the testbed's phenomena and stability per terrain."""
@@ -87,7 +115,8 @@ def check_sim_cmd(
         names = _terrain_list(terrain)
     except ValueError as exc:
         _fail(exc)
-    report = check_sim(names, episodes, random_episodes, workers or default_workers(), json_path)
+    with _executor(executor, address):
+        report = check_sim(names, episodes, random_episodes, workers or default_workers(), json_path)
     table = Table(title=f"check-sim ({episodes} episodes per policy)")
     cols = ["vertical_downward_jam_rate", "scripted_success_rate", "scripted_jam_rate",
             "scripted_mean_steps", "scripted_return_mean", "scripted_return_std",
@@ -126,6 +155,10 @@ def check_sim_cmd(
 def bench_sim_cmd(
     episodes: Annotated[int, typer.Option(help="Scripted episodes per terrain.")] = 3,
     terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all'.")] = "all",
+    workers: Annotated[int, typer.Option(help="Terrains measured at once (1: each alone, the cleanest timing).")]
+    = 1,
+    executor: ExecutorOption = None,
+    address: AddressOption = None,
     json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
     compare: Annotated[str | None, typer.Option(
         help="An earlier `bench sim --json` report (same machine): print its factors beside this run's.")] = None,
@@ -136,9 +169,13 @@ def bench_sim_cmd(
     from .experiments.bench_beds import parse_overrides
     from .experiments.bench_sim import bench_sim
 
+    if workers < 1:
+        _fail(ValueError(f"--workers {workers}: give 1 or more."))
     try:
         names = _terrain_list(terrain)
-        report = bench_sim(names, episodes, json_path, compare=compare, scene_overrides=parse_overrides(scene))
+        overrides = parse_overrides(scene)
+        with _executor(executor, address):
+            report = bench_sim(names, episodes, json_path, workers, compare=compare, scene_overrides=overrides)
     except ValueError as exc:
         _fail(exc)
     table = Table(title="bench sim (one core)")
@@ -261,7 +298,9 @@ def collect(
     source: Annotated[str, typer.Option(help="scripted | teleop (the simulated operator) | both")] = "both",
     episodes: Annotated[int, typer.Option(help="Episodes per (terrain, source) dataset.")] = 20,
     preset: Annotated[str | None, typer.Option(help="'paper': 5 terrains x (100 scripted + 20 teleop).")] = None,
-    workers: Annotated[int, typer.Option(help="Worker processes (default: CPU cores).")] = 0,
+    workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
+    executor: ExecutorOption = None,
+    address: AddressOption = None,
     seed: Annotated[int, typer.Option(help="Base seed (episode i of a dataset uses base + i).")] = 0,
     data_dir: Annotated[str | None, typer.Option(help="Data folder (default: user data folder).")] = None,
     json_path: Annotated[str | None, typer.Option("--json", help="Write the collection report here.")] = None,
@@ -285,7 +324,8 @@ def collect(
             sources = COLLECT_SOURCES if source == "both" else (source,)
             requests = [CollectionRequest(t, s, episodes, seed) for t in names for s in sources]
         t0, share = time.perf_counter(), CPUShare()
-        report = run_collect(requests, _data_dir(data_dir), workers or None)
+        with _executor(executor, address):
+            report = run_collect(requests, _data_dir(data_dir), workers or None)
     except (ValueError, DataError) as exc:
         _fail(exc)
     wall = time.perf_counter() - t0
@@ -378,7 +418,9 @@ def data_summary(
 def data_check_extraction(
     terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all'.")] = "sand,wood_blocks",
     episodes: Annotated[int, typer.Option(help="Simulated-operator episodes per terrain.")] = 20,
-    workers: Annotated[int, typer.Option(help="Worker processes (default: CPU cores).")] = 0,
+    workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
+    executor: ExecutorOption = None,
+    address: AddressOption = None,
     json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
 ) -> None:
     """Replay extracted teleoperation actions on the same beds; report the bucket-path error."""
@@ -389,7 +431,8 @@ def data_check_extraction(
         names = _terrain_list(terrain)
     except ValueError as exc:
         _fail(exc)
-    report = check_extraction(names, episodes, workers or default_workers())
+    with _executor(executor, address):
+        report = check_extraction(names, episodes, workers or default_workers())
     table = Table(title="extraction replay error (mm)")
     for c in ("terrain", "episodes", "step median", "step p95", "episode max median", "episode max p95"):
         table.add_column(c)
@@ -405,7 +448,9 @@ def data_check_extraction(
 def data_compare_sources(
     terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all'.")] = "sand,wood_blocks",
     episodes: Annotated[int, typer.Option(help="Shared seeds per terrain (each runs both demonstrators).")] = 24,
-    workers: Annotated[int, typer.Option(help="Worker processes (default: CPU cores).")] = 0,
+    workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
+    executor: ExecutorOption = None,
+    address: AddressOption = None,
     json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
 ) -> None:
     """Scripted and simulated teleop demonstrators on the same beds: paired return difference."""
@@ -415,7 +460,8 @@ def data_compare_sources(
     try:
         names = _terrain_list(terrain)
         log = None if json_path is None else json_path + ".episodes.jsonl"  # resumes a killed run
-        report = compare_sources(names, episodes, workers or default_workers(), log_path=log)
+        with _executor(executor, address):
+            report = compare_sources(names, episodes, workers or default_workers(), log_path=log)
     except ValueError as exc:
         _fail(exc)
     table = Table(title=f"demonstrators on {episodes} shared seeds (return: mean +- std)")
@@ -438,7 +484,15 @@ def reproduce(
         help="quick (minutes) | standard (more data, red mulch unseen) | paper (full scale, fragmented rocks "
              "unseen) | tiny (CI)")] = "quick",
     out: Annotated[str, typer.Option(help="Output folder (resumes a run of the same config).")] = "runs/quick",
-    workers: Annotated[int, typer.Option(help="Worker processes for simulation (default: CPU cores).")] = 0,
+    workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
+    executor: ExecutorOption = None,
+    address: AddressOption = None,
+    plan: Annotated[bool, typer.Option(
+        "--plan", help="Run nothing: predict the wall time of the run in --out on 1, 2, 8, 32, 128 (and --workers) "
+                       "workers from its stage records.")] = False,
+    summarize: Annotated[bool, typer.Option(
+        "--summarize", help="Run nothing: the cell statistics of the trials the run in --out has evaluated so far "
+                            "(while it runs, or after it was cut short).")] = False,
 ) -> None:
     """Reproduce the paper in simulation: datasets, encoders, BC/IQL, fine-tuning, evaluation, report."""
     from pathlib import Path
@@ -447,14 +501,21 @@ def reproduce(
     from .experiments.reproduce import preset as get_preset
     from .runtime.parallel import default_workers
 
+    if plan:
+        _print_plan(out, workers)
+        return
+    if summarize:
+        _print_summary(out)
+        return
     try:
         cfg = get_preset(preset)
     except ValueError as exc:
         _fail(exc)
     _torch_threads()
-    pipe = Pipeline(cfg, Path(out), workers or default_workers(), log=console.print)
     try:
-        report = pipe.run()
+        with _executor(executor, address):
+            pipe = Pipeline(cfg, Path(out), workers or default_workers(), log=console.print)
+            report = pipe.run()
     except OSError as exc:
         if exc.errno == errno.ENOSPC:
             _fail(f"{exc}. The disk holding {out} is full: free some space, then run the same command "
@@ -471,13 +532,81 @@ def reproduce(
     console.print(f"wall time {pipe.wall.get('total', 0):.0f} s; report: {Path(out) / 'report.html'}")
 
 
-def _torch_threads() -> None:
-    """Training runs alone (simulation workers are idle then): two threads on this 2-core machine."""
-    import os
+def _print_summary(out: str) -> None:
+    """`reproduce --summarize`: the evaluation so far as a table, written to <out>/evaluation_summary.json too."""
+    from pathlib import Path
 
+    from .experiments.reproduce import summarize_evaluation
+    from .runtime.provenance import write_json_atomic
+
+    try:
+        summary = summarize_evaluation(out)
+    except ValueError as exc:
+        _fail(exc)
+    table = Table(title=f"{out}: {summary['trials']} of {summary['trials_expected']} trials evaluated "
+                        f"({summary['preset']} preset)")
+    for c in ("terrain", "method", "n", "return mean +- std", "success", "jams", "duration (s)"):
+        table.add_column(c)
+    for terrain, row in summary["cells"].items():
+        for method, st in row.items():
+            dur = "-" if st["duration_mean_s"] is None else f"{st['duration_mean_s']:.1f}"
+            table.add_row(terrain, method, str(st["n"]), f"{st['return_mean']:.1f} +- {st['return_std']:.1f}",
+                          f"{st['success_rate']:.2f}", str(st["n_jammed"]), dur)
+    console.print(table)
+    path = Path(out) / "evaluation_summary.json"
+    write_json_atomic(path, summary)
+    console.print(f"wrote {path}")
+
+
+def _print_plan(out: str, workers: int) -> None:
+    """`reproduce --plan`: the predicted wall times as a table, written to <out>/plan.json too."""
+    from pathlib import Path
+
+    from .experiments.plan import DEFAULT_WORKERS, plan_run
+    from .runtime.provenance import write_json_atomic
+
+    counts = tuple(sorted(set(DEFAULT_WORKERS) | ({workers} if workers > 0 else set())))
+    try:
+        cores = plan_run(out, counts, "cpu")
+        contended = plan_run(out, counts, "wall")
+    except ValueError as exc:
+        _fail(exc)
+    table = Table(title=f"{out}: wall time in minutes, measured and predicted on N workers (a core each)")
+    table.add_column("stage", no_wrap=True)
+    for c in ("tasks", "measured", *[f"N={n}" for n in counts], "floor"):
+        table.add_column(c, justify="right")
+    for name, st in cores["stages"].items():
+        measured = f"{st['measured_s'] / 60:.1f}" + (f" ({st['measured_workers']})" if st["measured_workers"] else "")
+        table.add_row(name + (" (resumed)" if st["resumed"] else ""), str(st["tasks"]), measured,
+                      *[f"{st['predicted_s'][str(n)] / 60:.1f}" for n in counts], f"{st['floor_s'] / 60:.1f}")
+    table.add_row("total", "", f"{cores['measured_total_s'] / 60:.1f}",
+                  *[f"{cores['predicted_total_s'][str(n)] / 60:.1f}" for n in counts],
+                  f"{cores['floor_total_s'] / 60:.1f}")
+    table.add_row("as measured", "", "", *[f"{contended['predicted_total_s'][str(n)] / 60:.1f}" for n in counts],
+                  f"{contended['floor_total_s'] / 60:.1f}")
+    console.print(table)
+    console.print("measured: the run's own time (its workers); floor: N unbounded; 'as measured': tasks as slow as "
+                  "the run's instead of a core each. Per stage: <out>/plan.json.")
+    ratio = cores["task_wall_over_cpu"]
+    if ratio is not None and ratio > 1.15:
+        console.print(f"[yellow]note:[/yellow] the run's tasks took {ratio:.2f}x their CPU time (a busy machine): "
+                      "its measured times are longer than a core each would give.")
+    if cores["resumed_stages"]:
+        console.print(f"[yellow]note:[/yellow] {', '.join(cores['resumed_stages'])} resumed earlier work that "
+                      "their records do not time: the plan undercounts them.")
+    path = Path(out) / "plan.json"
+    write_json_atomic(path, {"cores": cores, "as_measured": contended})
+    console.print(f"wrote {path}")
+
+
+def _torch_threads() -> None:
+    """Training in this process runs alone (simulation workers are idle then): up to two threads
+    (a 256-wide update gains little from more), within the CPUs this process may use."""
     import torch
 
-    torch.set_num_threads(int(os.environ.get("EXCAVRL_TORCH_THREADS", min(2, os.cpu_count() or 1))))
+    from .runtime.executor import usable_cpus
+
+    torch.set_num_threads(int(os.environ.get("EXCAVRL_TORCH_THREADS", min(2, usable_cpus()))))
 
 
 def _episodes(terrain: str, data_dir: str | None, sources: str) -> list:
@@ -579,7 +708,9 @@ def evaluate(
     policy: Annotated[str, typer.Option(help="Checkpoint/run folder, or vertical_downward | scripted.")],
     terrain: Annotated[str, typer.Option(help="Terrain id.")],
     episodes: Annotated[int, typer.Option(help="Trials (evaluation seeds shared by every method).")] = 10,
-    workers: Annotated[int, typer.Option(help="Worker processes (default: CPU cores).")] = 0,
+    workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
+    executor: ExecutorOption = None,
+    address: AddressOption = None,
     data_dir: Annotated[str | None, typer.Option(help="Where the terrain's scripted demos are (for z_demo).")]
     = None,
     json_path: Annotated[str | None, typer.Option("--json", help="Write the trials and statistics here.")] = None,
@@ -615,7 +746,8 @@ def evaluate(
 
             make_policy(policy)
             spec = {"kind": "baseline", "name": policy}
-        trials = run_evaluate(terrain, spec, eval_seeds(episodes), workers or default_workers())
+        with _executor(executor, address):
+            trials = run_evaluate(terrain, spec, eval_seeds(episodes), workers or default_workers())
     except ValueError as exc:
         _fail(exc)
     stats = cell_stats(trials)

@@ -16,11 +16,10 @@ by the same command that measures the defaults.
 from __future__ import annotations
 
 import dataclasses
-import multiprocessing as mp
 
 import numpy as np
 
-from ..runtime.parallel import progress_bar
+from ..runtime.parallel import run_tasks
 from ..runtime.provenance import hardware, versions, write_json_atomic
 
 
@@ -78,14 +77,15 @@ def _still_bed(spec, cfg, strip, seconds: float) -> dict:
     }
 
 
-def _bench_one(terrain: str, overrides: dict, still_seconds: float, queue) -> None:
+def _bench_one(task: tuple) -> dict:
     from ..scene.beds import settle_strip
     from ..terrains import get_terrain
 
+    terrain, overrides, still_seconds = task
     spec, cfg = get_terrain(terrain), scene_config(overrides)
     strip = settle_strip(spec, cfg, 0)
     beds = [strip.bed(w, cfg) for w in range(cfg.strip_beds)]
-    queue.put({
+    return {
         "terrain": terrain,
         "settle_cpu_s_per_bed": strip.settle_cpu_s / cfg.strip_beds,
         "strip_beds": cfg.strip_beds,
@@ -93,7 +93,7 @@ def _bench_one(terrain: str, overrides: dict, still_seconds: float, queue) -> No
         "fill_height_m": strip.fill_height_m,
         "surface_std_m": float(np.std(strip.surface_z_m)),
         **_still_bed(spec, cfg, strip, still_seconds),
-    })
+    }
 
 
 def bench_beds(terrains: list[str], json_path: str | None, overrides: dict | None = None,
@@ -105,17 +105,9 @@ def bench_beds(terrains: list[str], json_path: str | None, overrides: dict | Non
     particle = [t for t in terrains if get_terrain(t).model == "particles"]
     if not particle:
         raise ValueError(f"No particle terrain among {', '.join(terrains)}: a continuum has no beds to settle.")
-    ctx = mp.get_context("spawn")
-    rows = []
-    with progress_bar() as progress:
-        bar = progress.add_task("bench beds", total=len(particle))
-        for t in particle:
-            q = ctx.Queue()
-            p = ctx.Process(target=_bench_one, args=(t, overrides or {}, still_seconds, q))
-            p.start()
-            rows.append(q.get())
-            p.join()
-            progress.advance(bar)
+    # One fresh process per terrain, one at a time: each settles alone, as a user's first episode does.
+    rows = run_tasks(_bench_one, [(t, overrides or {}, still_seconds) for t in particle], 1, "bench beds",
+                     start_method="spawn", fresh_process=True)
     report = {"terrains": {r["terrain"]: r for r in rows}, "scene_overrides": overrides or {},
               "scene": scene_config(overrides).to_dict(), "versions": versions(), "hardware": hardware()}
     if json_path:
