@@ -1,5 +1,6 @@
 import json
 
+import pytest
 from typer.testing import CliRunner
 
 from excavrl.cli import app
@@ -187,6 +188,40 @@ def test_bench_sim_reports_wall_and_cpu_realtime_factors(tmp_path):
     assert row["sim_seconds"] > 1.0 and row["peak_rss_MB"] > 0
     # One simulation thread: its CPU time cannot exceed its wall time (up to timer granularity).
     assert row["realtime_factor_cpu"] >= 0.95 * row["realtime_factor"] > 0
+
+
+def test_bench_sim_compares_against_an_earlier_report_and_measures_a_scene_override(tmp_path):
+    ref, out = tmp_path / "ref.json", tmp_path / "new.json"
+    ref.write_text(json.dumps({"terrains": {"sand": {"realtime_factor_cpu": 0.5}}}))
+    result = runner.invoke(app, ["bench", "sim", "--terrain", "sand", "--episodes", "1", "--json", str(out),
+                                 "--compare", str(ref), "--scene", "timestep_s=0.001"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    row = report["compare"]["terrains"]["sand"]
+    assert row["reference_realtime_factor_cpu"] == 0.5
+    assert row["speedup"] == pytest.approx(report["terrains"]["sand"]["realtime_factor_cpu"] / 0.5)
+    assert report["scene_overrides"] == {"timestep_s": 0.001} and report["hardware"]["usable_cores"] >= 1
+    assert "does not name its hardware" in " ".join(result.output.split())
+    for args, message in ((["--compare", str(tmp_path / "none.json")], "no such file"),
+                          (["--scene", "timestep=0.001"], "Unknown scene field"),
+                          (["--scene", "timestep_s"], "FIELD=VALUE")):
+        bad = runner.invoke(app, ["bench", "sim", "--terrain", "sand", "--episodes", "1", *args])
+        assert bad.exit_code != 0 and message in " ".join(bad.output.split()), bad.output
+
+
+def test_bench_beds_settles_a_strip_and_measures_whether_it_stays_still(tmp_path, tmp_cache):
+    out = tmp_path / "beds.json"
+    args = ["bench", "beds", "--terrain", "sand,wood_blocks", "--scene", "strip_beds=1", "--scene",
+            "tray_length_m=0.2", "--still-seconds", "0.1", "--json", str(out)]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    assert list(report["terrains"]) == ["wood_blocks"]  # a continuum has no beds to settle
+    row = report["terrains"]["wood_blocks"]
+    assert row["settle_cpu_s_per_bed"] > 0 and row["particles_per_bed"] > 5 and row["mujoco_warnings"] == 0
+    assert row["linear_speed_m_s_q50_99_max"][0] <= row["linear_speed_m_s_q50_99_max"][2]
+    bad = runner.invoke(app, ["bench", "beds", "--terrain", "sand"])
+    assert bad.exit_code != 0 and "continuum" in " ".join(bad.output.split())
 
 
 def test_reproduce_on_a_full_disk_says_what_to_do(tmp_path, monkeypatch):
