@@ -1,12 +1,15 @@
 """The Gymnasium environment: bucket penetration into a bed of rigid objects.
 
 Version history
-    v0: in development until the first release (MuJoCo 4.0.1, bed format 1); its physics
-        still changes with calibration, recorded in each terrain's spec_version and the
-        scene config saved beside every result. 2026-12-13: a bottom particle is frozen
-        only if it also stays below the teeth's target plane; pea pebbles v2 (rolling
-        resistance); wood blocks and red mulch scale their particles' rotational inertia
-        x2 in episodes (their content hash changes, their cached beds do not).
+    v0: in development until the first release; its physics still changes with
+        calibration, recorded in each terrain's spec_version, the scene config saved beside
+        every result and the physics key (which names the MuJoCo version).
+        2026-12-17: beds are windows of settled strips, 64 training and 64 evaluation beds
+        per terrain (`bed_split`), filled to the target plus 1.25 median particles with no
+        frozen bottom layer; particles beyond the bucket's reach plus one particle are
+        frozen; chipped-block hulls; a 2 ms physics step; one 100 N force halt.
+        2026-12-13: pea pebbles v2 (rolling resistance); wood blocks and red mulch scale
+        their particles' rotational inertia x2 in episodes.
 
 Observation (9 float32): c = (x, z, pitch) of the wrist relative to the origin pose
 (m, m, rad); their velocities (m/s, m/s, rad/s); the estimated terrain wrench
