@@ -132,6 +132,9 @@ def test_the_active_zone_freezes_what_the_bucket_cannot_reach():
     zone = ActiveZone(center_x=0.0, half_length_m=0.12, deep_center_x=0.03, deep_half_length_m=0.08,
                       deep_below_z_m=0.02)
     np.testing.assert_array_equal(zone.dynamic(shapes, pos, quat), [True, True, False, True, False, True])
+    # a bed's end walls: p1 (x = -0.10, 25 mm half-length) would touch a wall at -0.12
+    walled = dataclasses.replace(zone, window_half_m=0.12)
+    np.testing.assert_array_equal(walled.dynamic(shapes, pos, quat), [True, False, False, True, False, False])
     scene = build_scene(cfg, ImpedanceGains(), spec, shapes, pos, quat, cfg.slab_width_m(), active=zone)
     names = {scene.model.body(i).name for i in range(scene.model.nbody)}
     assert scene.n_dynamic_particles == 4 and {"p0", "p1", "p3", "p5"} <= names and not {"p2", "p4"} & names

@@ -172,7 +172,8 @@ class PenetrationEnv(gym.Env):
         wrist_x = contact_x - float(self._tip_local[0])
         active = ActiveZone(center_x=wrist_x + self._reach[0], half_length_m=self._reach[1],
                             deep_center_x=wrist_x + self._teeth_reach[0], deep_half_length_m=self._teeth_reach[1],
-                            deep_below_z_m=self._bed.fill_height_m - cfg.scene.design_depth_m)
+                            deep_below_z_m=self._bed.fill_height_m - cfg.scene.design_depth_m,
+                            window_half_m=0.5 * cfg.scene.tray_length_m)
         self.scene = build_scene(cfg.scene, cfg.gains, spec, self._bed.shapes, self._bed.pos,
                                  self._bed.quat, self._bed.slab_width_m, active=active,
                                  surface=(self._bed.surface_x_m, self._bed.surface_z_m))

@@ -149,13 +149,18 @@ class ActiveZone:
     deep_center_x: float
     deep_half_length_m: float
     deep_below_z_m: float
+    # A particle reaching within this of x = 0 +- window_half_m stays frozen: the bed is cut
+    # from a strip there, and a dynamic particle pressed into the tray's end wall is thrown
+    # out through it. None: no end walls to keep clear of (settling).
+    window_half_m: float | None = None
 
     def dynamic(self, shapes: ParticleShapes, pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
+        half = shapes.world_half_extents(quat)
         near = np.abs(pos[:, 0] - self.center_x) < self.half_length_m
-        top = pos[:, 2] + shapes.world_half_extents(quat)[:, 2]
-        deep = top < self.deep_below_z_m
+        deep = pos[:, 2] + half[:, 2] < self.deep_below_z_m
         near_teeth = np.abs(pos[:, 0] - self.deep_center_x) < self.deep_half_length_m
-        return near & (~deep | near_teeth)
+        inside = True if self.window_half_m is None else np.abs(pos[:, 0]) + half[:, 0] < self.window_half_m
+        return near & (~deep | near_teeth) & inside
 
 
 @dataclass
