@@ -29,7 +29,7 @@ def test_a_strip_settles_level_and_its_windows_are_disjoint_beds(tmp_cache):
     spec = get_terrain("wood_blocks")
     strip = get_strip(spec, SMALL, 0)
     fill = SMALL.fill_height_m(spec.mean_size_m)
-    assert strip.fill_height_m == fill == pytest.approx(0.05 + 1.25 * spec.mean_size_m)
+    assert strip.fill_height_m == fill == pytest.approx(0.05 + 1.5 * spec.mean_size_m)
     assert np.all(strip.pos[:, 2] > 0) and strip.pos[:, 2].max() < fill
     assert abs(np.median(strip.surface_z_m) - fill) < spec.size_range_m[1]  # levelled, not heaped
     a, b = get_bed(spec, SMALL, 0), get_bed(spec, SMALL, 1)

@@ -160,3 +160,20 @@ def test_reset_options_pick_the_bed_and_contact_point():
     assert info["bed"] == 2 and info["contact_x_m"] == 0.03
     teeth_x = env.scene.data.site_xpos[env.scene.teeth_site][0]
     assert abs(teeth_x - 0.03) < 0.005
+
+
+def test_the_first_contact_keeps_the_bucket_reach_inside_the_bed_window():
+    # Every particle terrain's reach fits the default window; the draws span the 4 cm region.
+    for terrain in ("pea_pebbles", "marble_chips", "red_mulch", "wood_blocks", "fragmented_rocks"):
+        PenetrationEnv(terrain=terrain)
+    env = PenetrationEnv(terrain="sand")
+    xs = [env.reset(seed=s)[1]["contact_x_m"] for s in range(12)]
+    region = env.config.contact_region_m
+    assert max(xs) - min(xs) <= region and max(xs) - min(xs) > 0.5 * region
+    # The reach extends further behind the teeth (the bucket's heel) than ahead: the draws
+    # sit ahead of the window's centre.
+    assert min(xs) > 0.0
+    short = dataclasses.replace(PenetrationConfig(terrain="fragmented_rocks"), scene=dataclasses.replace(
+        PenetrationConfig().scene, tray_length_m=0.30))
+    with pytest.raises(ValueError, match="tray_length_m"):
+        PenetrationEnv(config=short)

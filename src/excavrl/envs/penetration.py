@@ -5,9 +5,10 @@ Version history
         calibration, recorded in each terrain's spec_version, the scene config saved beside
         every result and the physics key (which names the MuJoCo version).
         2026-12-17: beds are windows of settled strips, 64 training and 64 evaluation beds
-        per terrain (`bed_split`), filled to the target plus 1.25 median particles with no
+        per terrain (`bed_split`), filled to the target plus 1.5 median particles with no
         frozen bottom layer; particles beyond the bucket's reach plus one particle are
-        frozen; chipped-block hulls; a 2 ms physics step; one 100 N force halt.
+        frozen; chipped-block hulls; a 2 ms physics step; one 100 N force halt; the first
+        contact drawn over 4 cm around the point that centres the bucket's reach on the bed.
         2026-12-13: pea pebbles v2 (rolling resistance); wood blocks and red mulch scale
         their particles' rotational inertia x2 in episodes.
 
@@ -82,6 +83,17 @@ class PenetrationEnv(gym.Env):
         margin = config.scene.active_margin_sizes * self.spec_terrain.mean_size_m
         self._reach = (float(0.5 * (reach_lo + reach_hi)), float(0.5 * (reach_hi - reach_lo)) + margin)
         self._teeth_reach = (float(pts["tip"][0]), d_lim + arc + margin)
+        # The first contact x that puts the reach's centre on the window's centre.
+        self._centred_contact_x = float(pts["tip"][0] - self._reach[0])
+        if self.spec_terrain.model == "particles":
+            half_window = 0.5 * config.scene.tray_length_m
+            needed = self._reach[1] + 0.5 * config.contact_region_m
+            if needed > half_window:
+                raise ValueError(
+                    f"Terrain {config.terrain!r}: the bucket's reach (+-{self._reach[1]:.3f} m) plus half the "
+                    f"contact region ({0.5 * config.contact_region_m:.3f} m) exceeds half the bed window "
+                    f"(scene.tray_length_m/2 = {half_window:.3f} m): the bucket would reach particles frozen at "
+                    "the window's end walls. Lengthen scene.tray_length_m or shrink contact_region_m.")
         self._renderer = None
         self.scene: Scene | None = None
         self.executor = PrimitiveExecutor()
@@ -165,7 +177,7 @@ class PenetrationEnv(gym.Env):
         else:
             bed_index = self._bed_range[int(rng.integers(len(self._bed_range)))]
         contact_x = float(options.get(
-            "contact_x", rng.uniform(-0.5, 0.5) * cfg.contact_region_m))
+            "contact_x", self._centred_contact_x + rng.uniform(-0.5, 0.5) * cfg.contact_region_m))
         self._bed = self.bed(bed_index)
         self._last_bed, self._last_contact_x = bed_index, contact_x
         spec = self.spec_terrain

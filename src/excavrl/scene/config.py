@@ -55,9 +55,11 @@ class SceneConfig:
     side_gap_m: float = 0.012  # free space between a bucket side plate and a tray wall
     # The bed is deep enough that a jam reads the terrain, not the tray: under the plane
     # the teeth reach at `design_depth_m` (the task's target) lie `floor_clearance_sizes`
-    # median particle lengths of dynamic material above the rigid bottom.
+    # median particle lengths of dynamic material above the rigid bottom. 1.5, not 1: a
+    # settled surface lies up to ~0.3 particle below its mean, and the requirement is at
+    # least one particle under the target in 95% of plunges (1.25 left 2-4% short).
     design_depth_m: float = 0.05
-    floor_clearance_sizes: float = 1.25
+    floor_clearance_sizes: float = 1.5
     continuum_fill_height_m: float = 0.07  # a continuum (RFT) has no bottom to reach: drawing only
     strip_beds: int = 4  # beds cut, side by side, from one long settled strip
     wall_friction: float = 0.2  # smooth acrylic walls: keep the slab from carrying load
