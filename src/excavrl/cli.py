@@ -104,6 +104,9 @@ def check_sim_cmd(
     executor: ExecutorOption = None,
     address: AddressOption = None,
     json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
+    compare: Annotated[str | None, typer.Option(
+        help="An earlier check-sim --json report (its episode log beside it): print each phenomenon "
+             "before and after, with 95% intervals.")] = None,
 ) -> None:
     """Measure the testbed's phenomena and stability per terrain."""
     from .experiments.check_sim import check_sim
@@ -116,7 +119,10 @@ def check_sim_cmd(
     except ValueError as exc:
         _fail(exc)
     with _executor(executor, address):
-        report = check_sim(names, episodes, random_episodes, workers or default_workers(), json_path)
+        try:
+            report = check_sim(names, episodes, random_episodes, workers or default_workers(), json_path, compare)
+        except FileNotFoundError as exc:
+            _fail(exc)
     table = Table(title=f"check-sim ({episodes} episodes per policy)")
     cols = ["vertical_downward_jam_rate", "scripted_success_rate", "scripted_jam_rate",
             "scripted_mean_steps", "scripted_return_mean", "scripted_return_std",
@@ -147,6 +153,14 @@ def check_sim_cmd(
         met = {True: "yes", False: "no", None: "not measured"}[row["met"]]
         verdicts.add_row(escape(row["target"]), escape(row["measured"]), met)
     console.print(verdicts)
+    if "compare" in report:
+        side = Table(title=f"before ({escape(report['compare']['before'])}) and after, 95% intervals")
+        for c in ("terrain", "phenomenon", "before", "after", "intervals"):
+            side.add_column(c)
+        for row in report["compare"]["rows"]:
+            gap = {True: "disjoint", False: "overlap", None: "-"}[row["separated"]]
+            side.add_row(row["terrain"], row["phenomenon"], row["before"], row["after"], gap)
+        console.print(side)
     if json_path:
         console.print(f"wrote {json_path}")
 

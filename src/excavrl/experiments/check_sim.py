@@ -18,7 +18,7 @@ from ..envs import PenetrationConfig
 from ..envs.config import physics_key
 from ..policies.baselines import make_policy
 from ..policies.rollout import run_episode
-from ..runtime.episode_log import run_resumable
+from ..runtime.episode_log import read_log, run_resumable
 from ..runtime.parallel import env_for, run_tasks
 from ..runtime.provenance import versions, write_json_atomic
 from ..scene.beds import get_strip
@@ -167,10 +167,15 @@ def terrain_row(mine: list[dict]) -> dict:
         "vertical_downward_success_rate": vd["success_rate"],
         "vertical_downward_mean_max_contact_force_N": vd["mean_max_contact_force_N"],
         "scripted_success_rate": sc["success_rate"],
+        "scripted_success_rate_ci95": _wilson95([r["success"] for r in sc_rows]),
         "scripted_jam_rate": sc["jam_rate"],
+        "scripted_jam_rate_ci95": _wilson95([r["jammed"] for r in sc_rows]),
         "scripted_mean_steps": sc["mean_steps"],
         "scripted_mean_steps_ci95": _ci95([r["steps"] for r in sc_rows]),
         "scripted_return_mean": sc["return_mean"],
+        "scripted_return_mean_ci95": _ci95([r["episode_return"] for r in sc_rows]),
+        "scripted_mean_max_contact_force_N": sc["mean_max_contact_force_N"],
+        "scripted_mean_max_contact_force_N_ci95": _ci95([r["max_contact_force_N"] for r in sc_rows]),
         "scripted_return_std": sc["return_std"],
         "scripted_return_std_over_abs_mean": sc["return_std"] / max(abs(sc["return_mean"]), 1e-9),
         "mean_max_contact_force_N": float(np.mean(penetrating)),
@@ -188,7 +193,8 @@ def terrain_row(mine: list[dict]) -> dict:
 
 
 def check_sim(terrains: list[str], episodes: int, random_episodes: int, workers: int,
-              json_path: str | None) -> dict:
+              json_path: str | None, compare_with: str | None = None) -> dict:
+    before = report_from_log(compare_with) if compare_with else None  # a bad path fails before any episode
     tasks = []
     for t in terrains:
         tasks += [(t, "vertical_downward", 1000 + s, False) for s in range(episodes)]
@@ -206,9 +212,66 @@ def check_sim(terrains: list[str], episodes: int, random_episodes: int, workers:
         report["terrains"][t]["median_particle_size_m"] = get_terrain(t).mean_size_m
     report["unstable_reasons"] = sorted({r["unstable_reason"] for r in rows if r["unstable"]})
     report["targets"] = targets(report)
+    if before is not None:
+        report["compare"] = {"before": str(compare_with), "rows": compare(before, report["terrains"])}
     if json_path:
         write_json_atomic(json_path, report)
     return report
+
+
+# The phenomena compared before and after a physics change (check-sim --compare): the
+# report's key, its interval's key (None: quantiles), and how to print one value.
+COMPARED = (
+    ("plunge jam rate", "vertical_downward_jam_rate", "vertical_downward_jam_rate_ci95", "{:.2f}"),
+    ("plunge halt depth (mm, median)", "plunge_halt_depth_m_q05_50_95", None, "mm"),
+    ("scripted success rate", "scripted_success_rate", "scripted_success_rate_ci95", "{:.2f}"),
+    ("scripted jam rate", "scripted_jam_rate", "scripted_jam_rate_ci95", "{:.2f}"),
+    ("scripted steps", "scripted_mean_steps", "scripted_mean_steps_ci95", "{:.0f}"),
+    ("scripted return", "scripted_return_mean", "scripted_return_mean_ci95", "{:.1f}"),
+    ("scripted peak force (N)", "scripted_mean_max_contact_force_N", "scripted_mean_max_contact_force_N_ci95",
+     "{:.1f}"),
+)
+
+
+def report_from_log(json_path: str | Path) -> dict[str, dict]:
+    """Per-terrain rows rebuilt from a check-sim report's episode log (`<json>.episodes.jsonl`),
+    so a report written before a field existed can still be compared on it. A task logged
+    more than once (a resumed run under changed physics) counts with its last row, the one
+    that report was written from."""
+    log = Path(str(json_path) + ".episodes.jsonl")
+    if not log.exists():
+        raise FileNotFoundError(f"{log} not found: --compare takes a check-sim --json report whose "
+                                "episode log (<report>.episodes.jsonl) lies beside it.")
+    rows = list(read_log(log).values())
+    out = {}
+    for t in sorted({r["terrain"] for r in rows}):
+        out[t] = terrain_row([r for r in rows if r["terrain"] == t])
+    return out
+
+
+def _value_text(row: dict, key: str, ci_key: str | None, fmt: str) -> str:
+    v = row.get(key)
+    if v is None:
+        return "-"
+    if fmt == "mm":  # quantiles: the median, and the 5th-95th percentile range
+        return f"{1000 * v[1]:.0f} ({1000 * v[0]:.0f}-{1000 * v[2]:.0f})"
+    ci = row.get(ci_key) if ci_key else None
+    return fmt.format(v) + ("" if ci is None else f" [{fmt.format(ci[0])}, {fmt.format(ci[1])}]")
+
+
+def compare(before: dict[str, dict], after: dict[str, dict]) -> list[dict]:
+    """One row per terrain and phenomenon with its value and 95% interval before and after;
+    `separated` says whether the two intervals are disjoint (None: no intervals)."""
+    out = []
+    for t in after:
+        if t not in before:
+            continue
+        for name, key, ci_key, fmt in COMPARED:
+            b, a = before[t].get(ci_key) if ci_key else None, after[t].get(ci_key) if ci_key else None
+            separated = None if (b is None or a is None) else bool(b[1] < a[0] or a[1] < b[0])
+            out.append({"terrain": t, "phenomenon": name, "before": _value_text(before[t], key, ci_key, fmt),
+                        "after": _value_text(after[t], key, ci_key, fmt), "separated": separated})
+    return out
 
 
 # The issue's acceptance targets for the testbed (docs/physics.md, 'check-sim').
