@@ -163,7 +163,7 @@ def test_reset_options_pick_the_bed_and_contact_point():
 
 
 def test_the_first_contact_keeps_the_bucket_reach_inside_the_bed_window():
-    # Every particle terrain's reach fits the default window; the draws span the 4 cm region.
+    # Every particle terrain's reach fits the default window; the draws span the region.
     for terrain in ("pea_pebbles", "marble_chips", "red_mulch", "wood_blocks", "fragmented_rocks"):
         PenetrationEnv(terrain=terrain)
     env = PenetrationEnv(terrain="sand")
@@ -171,9 +171,9 @@ def test_the_first_contact_keeps_the_bucket_reach_inside_the_bed_window():
     region = env.config.contact_region_m
     assert max(xs) - min(xs) <= region and max(xs) - min(xs) > 0.5 * region
     # The reach extends further behind the teeth (the bucket's heel) than ahead: the draws
-    # sit ahead of the window's centre.
-    assert min(xs) > 0.0
+    # are centred ahead of the window's centre (by 39 mm for this bucket).
+    assert np.mean(xs) > 0.015
     short = dataclasses.replace(PenetrationConfig(terrain="fragmented_rocks"), scene=dataclasses.replace(
-        PenetrationConfig().scene, tray_length_m=0.30))
+        PenetrationConfig().scene, tray_length_m=0.36))
     with pytest.raises(ValueError, match="tray_length_m"):
         PenetrationEnv(config=short)

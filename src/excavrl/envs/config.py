@@ -27,11 +27,12 @@ class PenetrationConfig:
     force_weight: float = 0.0004  # w_2 of the paper, on ||(F_x, F_z, M_pitch)||^2
     contact_threshold_N: float = 3.0  # the approach stops when ||F|| exceeds this
     approach_speed_m_s: float = 0.03  # slow descent before the episode starts
-    # First contact x is drawn uniformly over this extent, placed so that the bucket's reach
-    # (its sweep and rotation at Table 1's largest limits, plus one particle) is centred on
-    # the bed window: everything the bucket can reach then lies inside the window on every
-    # terrain, away from the end walls where a bed is cut from its strip.
-    contact_region_m: float = 0.04
+    # First contact x is drawn uniformly over this extent (the x-extent of the paper's
+    # 10 x 15 cm region), placed so that the bucket's reach (its sweep and rotation at
+    # Table 1's largest limits, plus one particle) is centred on the bed window: everything
+    # the bucket can reach then lies inside the window, away from the end walls where a bed
+    # is cut from its strip (the window is long enough on every terrain: scene.tray_length_m).
+    contact_region_m: float = 0.10
     # Distinct settled beds per terrain: beds 0.. train (data collection, fine-tuning),
     # the next `evaluation_beds` evaluate; no evaluation runs on a bed that made training data.
     training_beds: int = 64

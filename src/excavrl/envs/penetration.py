@@ -7,8 +7,8 @@ Version history
         2026-12-17: beds are windows of settled strips, 64 training and 64 evaluation beds
         per terrain (`bed_split`), filled to the target plus 1.5 median particles with no
         frozen bottom layer; particles beyond the bucket's reach plus one particle are
-        frozen; chipped-block hulls; a 2 ms physics step; one 100 N force halt; the first
-        contact drawn over 4 cm around the point that centres the bucket's reach on the bed.
+        frozen; chipped-block hulls; a 2 ms physics step; one 100 N force halt; 0.42 m beds,
+        the first contact drawn over 10 cm around the point that centres the reach on the bed.
         2026-12-13: pea pebbles v2 (rolling resistance); wood blocks and red mulch scale
         their particles' rotational inertia x2 in episodes.
 

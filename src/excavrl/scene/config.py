@@ -51,7 +51,9 @@ class SceneConfig:
     """The tray, the particle bed and the physics solver."""
 
     bucket: BucketGeometry = BucketGeometry()
-    tray_length_m: float = 0.36  # the bed one episode holds, along x (the bucket's working plane)
+    # The bed one episode holds, along x (the bucket's working plane): the reach of the
+    # bucket on the largest particles (+-0.156 m) plus half the contact region (0.05 m) fits.
+    tray_length_m: float = 0.42
     side_gap_m: float = 0.012  # free space between a bucket side plate and a tray wall
     # The bed is deep enough that a jam reads the terrain, not the tray: under the plane
     # the teeth reach at `design_depth_m` (the task's target) lie `floor_clearance_sizes`
