@@ -194,7 +194,7 @@ def test_another_held_out_terrain_reruns_finetuning_but_not_the_encoders_or_poli
 
 def test_a_finished_finetuning_job_is_kept_and_a_changed_one_runs_again(tmp_path):
     from excavrl.experiments.reproduce import _finetune_record, _FinetuneJob, _run_finetune_job
-    from excavrl.runtime.provenance import write_json_atomic
+    from excavrl.runtime.files import write_json_atomic
 
     def job(out, rounds):
         return _FinetuneJob(str(out), {("sand", "scripted"): {2, 1}}, "iql", str(out / "policies/iql/sand/seed0"),

@@ -1,9 +1,15 @@
-"""Runtime helpers: the CPU-share measurement every timing carries, and atomic writes."""
+"""Runtime helpers: the CPU-share measurement every timing carries, atomic writes, short hashes."""
 
+import hashlib
+import os
+import stat
+
+import numpy as np
 import pytest
 
 from excavrl.runtime import provenance
-from excavrl.runtime.provenance import CPUShare, write_atomic
+from excavrl.runtime.files import atomic_open, short_hash, write_atomic
+from excavrl.runtime.provenance import CPUShare
 
 
 def test_cpu_share_reads_steal_from_proc_stat(monkeypatch):
@@ -33,6 +39,35 @@ def test_write_atomic_leaves_no_partial_file_on_error(tmp_path):
     with pytest.raises(TypeError):
         write_atomic(target, 12345)  # neither str nor bytes: fails before the rename
     assert target.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["a.json"]
+
+
+def test_atomic_writes_get_normal_permissions(tmp_path):
+    old_umask = os.umask(0o022)
+    try:
+        write_atomic(tmp_path / "a.txt", "x")
+        with atomic_open(tmp_path / "b.npz") as f:
+            np.savez(f, a=np.arange(3))
+    finally:
+        os.umask(old_umask)
+    for name in ("a.txt", "b.npz"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o644, name  # not mkstemp's 0600
+    with np.load(tmp_path / "b.npz") as z:
+        assert list(z["a"]) == [0, 1, 2]
+
+
+def test_atomic_open_keeps_the_old_file_when_the_writer_fails(tmp_path):
+    target = tmp_path / "b.bin"
+    write_atomic(target, b"old")
+    with pytest.raises(RuntimeError), atomic_open(target) as f:
+        f.write(b"half")
+        raise RuntimeError("killed")
+    assert target.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["b.bin"]
+
+
+def test_short_hash_is_the_sha256_prefix_of_the_parts_joined():
+    assert short_hash("ab", b"c") == hashlib.sha256(b"abc").hexdigest()[:16]
+    assert short_hash() == hashlib.sha256(b"").hexdigest()[:16]
+    assert short_hash("a") != short_hash("b")
 
 
 def test_tree_memory_counts_a_grandchild_that_getrusage_would_miss():

@@ -36,7 +36,8 @@ def _terrain_list(terrain: str) -> list[str]:
 
 def _write_report(json_path: str | None, report: dict) -> None:
     """Write a command's JSON report with the versions that produced it (when --json was given)."""
-    from .runtime.provenance import versions, write_json_atomic
+    from .runtime.files import write_json_atomic
+    from .runtime.provenance import versions
 
     if json_path:
         write_json_atomic(json_path, {**report, "versions": versions()})
@@ -311,7 +312,8 @@ def collect(
     from .data.collect import COLLECT_SOURCES, CollectionRequest, paper_requests
     from .data.collect import collect as run_collect
     from .data.store import DataError
-    from .runtime.provenance import CPUShare, versions, write_json_atomic
+    from .runtime.files import write_json_atomic
+    from .runtime.provenance import CPUShare, versions
     from .terrains import TRAINING_TERRAINS
 
     try:
@@ -537,7 +539,7 @@ def _print_summary(out: str) -> None:
     from pathlib import Path
 
     from .experiments.reproduce import summarize_evaluation
-    from .runtime.provenance import write_json_atomic
+    from .runtime.files import write_json_atomic
 
     try:
         summary = summarize_evaluation(out)
@@ -563,7 +565,7 @@ def _print_plan(out: str, workers: int) -> None:
     from pathlib import Path
 
     from .experiments.plan import DEFAULT_WORKERS, plan_run
-    from .runtime.provenance import write_json_atomic
+    from .runtime.files import write_json_atomic
 
     counts = tuple(sorted(set(DEFAULT_WORKERS) | ({workers} if workers > 0 else set())))
     try:
@@ -722,8 +724,9 @@ def evaluate(
     from .experiments.evaluate import checkpoint_spec, eval_seeds
     from .experiments.evaluate import evaluate as run_evaluate
     from .experiments.stats import cell_stats
+    from .runtime.files import write_json_atomic
     from .runtime.parallel import default_workers
-    from .runtime.provenance import versions, write_json_atomic
+    from .runtime.provenance import versions
 
     try:
         _terrain_list(terrain)

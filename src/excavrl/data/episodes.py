@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..runtime.provenance import write_atomic
+from ..runtime.files import write_atomic
 
 OBS_DIM = 9
 ACT_DIM = 8
@@ -122,7 +122,7 @@ def save_npz(ep: Episode, path: str | Path) -> Path:
     arrays["header_json"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
     buf = io.BytesIO()
     np.savez(buf, **arrays)
-    return write_atomic(path, buf.getvalue(), fsync=True)
+    return write_atomic(path, buf.getvalue())
 
 
 def load_npz(path: str | Path) -> Episode:

@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 import platformdirs
 
+from ..runtime.files import fsync_dir, fsync_tree
 from ..terrains import TRAINING_TERRAINS, TerrainSpec, get_terrain, terrain_names
 from .episodes import (
     ACT_DIM,
@@ -612,7 +613,7 @@ def _publish_new(ds_dir: Path, write, episodes: list[Episode] | None) -> None:
     try:
         write(build)
         _verify_build(build, episodes)
-        _fsync_tree(build)
+        fsync_tree(build)
         _swap(ds_dir, build)
     except BaseException:
         shutil.rmtree(build, ignore_errors=True)
@@ -650,7 +651,7 @@ def _swap(ds_dir: Path, build: Path) -> None:
         os.rename(build, link)
     else:
         os.replace(tmp_link, link)
-    _fsync_dir(ds_dir)
+    fsync_dir(ds_dir)
 
 
 def _resolved_data(ds_dir: Path) -> Path | None:
@@ -671,44 +672,16 @@ def _remove_stale_builds(ds_dir: Path) -> None:
 
 @contextlib.contextmanager
 def _build_lock(ds_dir: Path) -> Iterator[None]:
-    """One builder per dataset at a time (an advisory lock, released if the process dies)."""
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - not POSIX
+    """One builder per dataset at a time (an OS file lock, released if the process dies; any OS)."""
+    from filelock import FileLock
+
+    with FileLock(ds_dir / _LOCK):
         yield
-        return
-    with open(ds_dir / _LOCK, "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-
-
-def _fsync_tree(folder: Path) -> None:
-    for path in folder.iterdir():
-        if path.is_file():
-            with open(path, "rb") as f:
-                os.fsync(f.fileno())
-    _fsync_dir(folder)
-
-
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:  # pragma: no cover - e.g. Windows
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover
-        pass
-    finally:
-        os.close(fd)
 
 
 def _write_namespace_metadata(root: Path, dataset_id: str) -> None:
     """Minari's `namespace_metadata.json` files, so `minari list local` groups the datasets."""
-    from ..runtime.provenance import write_json_atomic
+    from ..runtime.files import write_json_atomic
 
     parts = dataset_id.split("/")[:-1]
     for depth in range(1, len(parts) + 1):

@@ -63,7 +63,8 @@ def summarize(data_dir: DataDirLike, out_dir: str | Path,
     `progress(dataset_id)` is called before each dataset is read (reading ~600 episodes
     takes seconds). Returns what summary.json holds.
     """
-    from ..runtime.provenance import versions, write_json_atomic
+    from ..runtime.files import write_json_atomic
+    from ..runtime.provenance import versions
 
     dd = as_data_dir(data_dir)
     out_dir = check_writable(out_dir)
@@ -136,7 +137,7 @@ def _histograms(per_episode: dict, quantity: str, label: str, path: Path) -> Pat
         ax.set_xlabel(label)
         ax.set_ylabel("episodes")
         ax.legend(fontsize="small")
-    from ..runtime.provenance import write_atomic
+    from ..runtime.files import write_atomic
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)

@@ -20,6 +20,7 @@ import numpy as np
 
 from ..policies.rollout import run_episode
 from ..runtime.episode_log import run_resumable
+from ..runtime.files import short_hash
 from ..runtime.parallel import env_for, run_tasks
 
 EVAL_SEED_OFFSET = 5_000_000  # disjoint from collection (0.., 1_000_000.., 2_000_000..)
@@ -32,8 +33,6 @@ def eval_seeds(trials: int, offset: int = 0) -> list[int]:
 
 def checkpoint_spec(path: str | Path, z_demo) -> dict:
     """The spec of a policy checkpoint (a checkpoint or run folder), with the hash of its weights."""
-    import hashlib
-
     from ..learning.checkpoint import WEIGHTS_FILE, CheckpointError, latest_checkpoint
 
     path = Path(path).resolve()
@@ -41,7 +40,7 @@ def checkpoint_spec(path: str | Path, z_demo) -> dict:
     if ckpt is None:
         raise CheckpointError(f"{path}: no checkpoint here (expected {WEIGHTS_FILE}, or a run folder with "
                               "checkpoints/step_<N>/).")
-    digest = hashlib.sha256((ckpt / WEIGHTS_FILE).read_bytes()).hexdigest()[:16]
+    digest = short_hash((ckpt / WEIGHTS_FILE).read_bytes())
     return {"kind": "checkpoint", "path": str(path), "z_demo": None if z_demo is None else list(z_demo),
             "weights": digest}
 

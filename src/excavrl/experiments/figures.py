@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..runtime.provenance import write_atomic
+from ..runtime.files import write_atomic
 from .stats import force_thresholds, jamming_free_rate, pooled_trials
 from .tables import method_label, terrain_label
 

@@ -44,7 +44,7 @@ def render_episode(terrain: str, policy, out: str, seed: int = 0,
     env.close()
     out_path.parent.mkdir(parents=True, exist_ok=True)
     if suffix == ".png":
-        from ..runtime.provenance import write_atomic
+        from ..runtime.files import write_atomic
 
         write_atomic(out_path, iio.imwrite("<bytes>", filmstrip(frames, n_strip), extension=".png"))
     elif suffix == ".mp4":

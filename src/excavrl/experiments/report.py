@@ -55,7 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..runtime.provenance import write_atomic
+from ..runtime.files import write_atomic
 from . import figures as fg
 from .stats import BOOT_SEED, N_BOOT, all_cell_stats, jamming_free_rate, paired_difference, pooled_trials
 from .tables import table2, table3, write_table

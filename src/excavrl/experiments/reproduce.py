@@ -25,7 +25,6 @@ by policy weights, z_demo and seed) and runs only the trials it lacks.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import shutil
@@ -36,8 +35,9 @@ from pathlib import Path
 import numpy as np
 
 from ..runtime.executor import current_executor, record_tasks
+from ..runtime.files import short_hash, write_json_atomic
 from ..runtime.parallel import default_workers, run_tasks, torch_threads
-from ..runtime.provenance import CPUShare, TreeMemory, versions, write_json_atomic
+from ..runtime.provenance import CPUShare, TreeMemory, versions
 from ..terrains import get_terrain
 
 # The evaluation starts this many trials of every cell before the rest of any cell, so a
@@ -130,7 +130,7 @@ def preset(name: str) -> ReproduceConfig:
 
 
 def _hash(payload) -> str:
-    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return short_hash(json.dumps(payload, sort_keys=True, default=str))
 
 
 @dataclass

@@ -28,7 +28,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..runtime.provenance import write_atomic
+from ..runtime.files import write_atomic
 
 TABLE2_METHODS = ("vertical_downward", "demos_scripted", "demos_teleop", "bc", "iql", "iql_finetuned")
 TABLE3_METHODS = ("vertical_downward", "demos_scripted", "demos_teleop", "general", "general_finetuned")

@@ -31,6 +31,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from ..runtime import provenance
+from ..runtime.files import fsync_dir, fsync_tree
 
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
@@ -114,14 +115,6 @@ def load_optimizers(optimizers: dict[str, torch.optim.Optimizer], tensors: dict[
 
 # --- files ----------------------------------------------------------------------------------
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def write_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor], meta: dict) -> Path:
     """Write the folder `path` atomically (temporary folder, fsync, rename)."""
     path = Path(path)
@@ -137,14 +130,11 @@ def write_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor], meta: d
         with open(tmp / META_FILE, "w") as f:
             json.dump(meta, f, indent=2)
             f.write("\n")
-        for name in (WEIGHTS_FILE, META_FILE):
-            with open(tmp / name, "rb") as f:
-                os.fsync(f.fileno())
-        _fsync_dir(tmp)
+        fsync_tree(tmp)
         if path.exists():
             shutil.rmtree(path)
         os.replace(tmp, path)
-        _fsync_dir(path.parent)
+        fsync_dir(path.parent)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

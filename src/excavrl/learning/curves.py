@@ -7,7 +7,7 @@ import io
 import math
 from pathlib import Path
 
-from ..runtime.provenance import write_atomic
+from ..runtime.files import write_atomic
 
 
 class CurveLog:

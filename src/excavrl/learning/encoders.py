@@ -40,7 +40,6 @@ dataset. At inference latents are posterior means.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -50,6 +49,7 @@ import torch
 from torch import nn
 
 from ..data.episodes import ACT_DIM, OBS_DIM, OBS_NAMES, SOURCES, Episode
+from ..runtime.files import short_hash
 from .configs import to_json, validate
 from .networks import MLP
 from .normalization import Normalizer
@@ -354,11 +354,10 @@ class ContextEncoders(nn.Module):
 
     def fingerprint(self) -> str:
         """sha256 of the config, the statistics and the weights: names this exact frozen encoder."""
-        h = hashlib.sha256(json.dumps(self.config_json(), sort_keys=True).encode())
+        parts: list[str | bytes] = [json.dumps(self.config_json(), sort_keys=True)]
         for name, t in sorted(self.state_dict().items()):
-            h.update(name.encode())
-            h.update(t.detach().contiguous().numpy().tobytes())
-        return h.hexdigest()[:16]
+            parts += [name, t.detach().contiguous().numpy().tobytes()]
+        return short_hash(*parts)
 
     @torch.no_grad()
     def encode_prefixes(self, episodes: Sequence[Episode]) -> list[np.ndarray]:

@@ -10,7 +10,6 @@ must use the same.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -21,7 +20,8 @@ import torch
 
 from ..data.episodes import ACT_DIM, OBS_DIM, OBS_NAMES, Episode
 from ..primitives import PARAMETER_NAMES
-from ..runtime.provenance import write_json_atomic
+from ..runtime.files import short_hash, write_json_atomic
+from ..runtime.progress import progress_bar
 from . import checkpoint as ckpt
 from .bc import BCAgent, BCConfig
 from .configs import from_json, to_json, validate
@@ -50,15 +50,6 @@ class TrainingDiverged(RuntimeError):
 
 # --- the loop every trainer shares -------------------------------------------------------------
 
-def _progress(enabled: bool):
-    if not enabled:
-        return None
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn, TimeRemainingColumn
-
-    return Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
-                    TimeElapsedColumn(), TimeRemainingColumn())
-
-
 def run_loop(step_fn: Callable[[bool], dict[str, torch.Tensor]], start: int, stop: int, *, log_every: int,
              checkpoint_every: int, save: Callable[[int], Path], curves: CurveLog, last_good: Path | None,
              progress: bool = False, description: str = "training") -> Path | None:
@@ -67,7 +58,7 @@ def run_loop(step_fn: Callable[[bool], dict[str, torch.Tensor]], start: int, sto
     `save(step)` writes the checkpoint after `step` updates and returns its path. Returns
     the path of the last checkpoint written.
     """
-    bar = _progress(progress)
+    bar = progress_bar() if progress else None
     task = bar.add_task(description, total=stop, completed=start) if bar else None
     if bar:
         bar.start()
@@ -117,14 +108,13 @@ def _clear_run(out_dir: Path) -> None:
 
 def _episode_summary(episodes: Sequence[Episode]) -> dict:
     """Counts, and a fingerprint of every observation, action and reward (in order)."""
-    h = hashlib.sha256()
+    parts: list[str | bytes] = []
     for ep in episodes:
-        for a in (ep.observations, ep.actions, ep.rewards, ep.terminations):
-            h.update(np.ascontiguousarray(a).tobytes())
-        h.update(f"{ep.terrain}/{ep.source}/{ep.seed}".encode())
+        parts += [np.ascontiguousarray(a).tobytes() for a in (ep.observations, ep.actions, ep.rewards, ep.terminations)]
+        parts.append(f"{ep.terrain}/{ep.source}/{ep.seed}")
     return {"episodes": len(episodes), "transitions": int(sum(ep.length for ep in episodes)),
             "terrains": sorted({ep.terrain for ep in episodes}),
-            "sources": sorted({ep.source for ep in episodes}), "fingerprint": h.hexdigest()[:16]}
+            "sources": sorted({ep.source for ep in episodes}), "fingerprint": short_hash(*parts)}
 
 
 # --- encoders ---------------------------------------------------------------------------------

@@ -10,7 +10,6 @@ stays within one task. Without encoders, s = c (the 9-float context).
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -18,6 +17,7 @@ import numpy as np
 import torch
 
 from ..data.episodes import OBS_NAMES, Episode
+from ..runtime.files import short_hash
 from .encoders import ContextEncoders, DemoPool, product_of_gaussians
 from .iql import Batch
 from .normalization import Normalizer
@@ -42,10 +42,8 @@ class Transitions:
         return len(self.act)
 
     def fingerprint(self) -> str:
-        h = hashlib.sha256()
-        for a in (self.obs, self.act, self.rew, self.terminal, self.next_obs):
-            h.update(np.ascontiguousarray(a).tobytes())
-        return h.hexdigest()[:16]
+        return short_hash(*(np.ascontiguousarray(a).tobytes()
+                            for a in (self.obs, self.act, self.rew, self.terminal, self.next_obs)))
 
     @classmethod
     def concat(cls, parts: Sequence[Transitions]) -> Transitions:

@@ -11,15 +11,8 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable
 from contextlib import contextmanager
 
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
-
 from .executor import current_executor
+from .progress import progress_bar
 
 _ENVS: dict = {}
 
@@ -27,11 +20,6 @@ _ENVS: dict = {}
 def default_workers() -> int:
     """How many one-CPU tasks the current executor runs at once (local: the CPUs this process may use)."""
     return current_executor().workers
-
-
-def progress_bar() -> Progress:
-    return Progress("[progress.description]{task.description}", BarColumn(),
-                    MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
 
 
 def env_for(terrain: str, bed_split: str = "training"):

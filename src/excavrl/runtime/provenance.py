@@ -1,15 +1,16 @@
-"""Versions and configs written beside every result, and atomic file writes."""
+"""Versions, hardware and resource use recorded beside every result."""
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import subprocess
 import threading
-import uuid
 from importlib import metadata
 from pathlib import Path
+
+# Re-exported for the modules that still import them from here (experiments/check_sim.py, bench_*.py).
+from .files import write_atomic, write_json_atomic  # noqa: F401
 
 
 def versions() -> dict:
@@ -155,44 +156,3 @@ def _pss_bytes(pid: int) -> int | None:
     except (OSError, ValueError, IndexError):
         return None
     return None
-
-
-def write_atomic(path: str | Path, data: str | bytes, fsync: bool = False) -> Path:
-    """Write text or bytes to a unique temporary name beside `path`, then rename over it.
-
-    A kill never leaves half a file under `path`. The temporary file is opened with
-    normal permissions (the umask applies; mkstemp's 0600 would survive the rename).
-    `fsync` forces the bytes to disk before the rename (committed episodes).
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
-    try:
-        with open(tmp, "xb") as f:
-            f.write(data.encode() if isinstance(data, str) else data)
-            if fsync:
-                f.flush()
-                os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
-
-
-def write_json_atomic(path: str | Path, payload: dict) -> Path:
-    """Write JSON atomically (see `write_atomic`)."""
-    return write_atomic(path, json.dumps(payload, indent=2, default=_default) + "\n")
-
-
-def _default(obj):
-    try:
-        import numpy as np
-
-        if isinstance(obj, np.generic):
-            return obj.item()
-        if isinstance(obj, np.ndarray):
-            return obj.tolist()
-    except ImportError:  # pragma: no cover
-        pass
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
