@@ -6,10 +6,11 @@ import pytest
 from typer.testing import CliRunner
 
 from excavrl.cli import app
-from excavrl.data.collect import TELEOP_SEED_OFFSET, make_source_policy
+from excavrl.data.collect import make_source_policy
 from excavrl.data.recording import record_episode
 from excavrl.experiments.demonstrators import paired_verdict
 from excavrl.runtime.parallel import env_for
+from excavrl.runtime.seeds import TELEOP_SEED_BASE
 
 
 def test_both_demonstrators_run_on_the_teleop_datasets_seeds_and_are_paired_per_seed(tmp_path):
@@ -19,7 +20,7 @@ def test_both_demonstrators_run_on_the_teleop_datasets_seeds_and_are_paired_per_
     assert result.exit_code == 0, result.output
     report = json.loads(out.read_text())
     assert "versions" in report and "verdict" in result.output
-    assert report["seeds"] == [TELEOP_SEED_OFFSET, TELEOP_SEED_OFFSET + 1]
+    assert report["seeds"] == [TELEOP_SEED_BASE, TELEOP_SEED_BASE + 1]
     row = report["terrains"]["sand"]
     eps = {(e["source"], e["seed"]): e for e in row["episodes"]}
     assert set(eps) == {(s, seed) for s in ("scripted", "teleop") for seed in report["seeds"]}

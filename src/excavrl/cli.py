@@ -309,8 +309,9 @@ def collect(
     """Collect demonstrations into Minari datasets (resumable: rerun to finish)."""
     import time
 
-    from .data.collect import COLLECT_SOURCES, CollectionRequest, paper_requests
+    from .data.collect import CollectionRequest, paper_requests
     from .data.collect import collect as run_collect
+    from .data.episodes import DEMO_SOURCES
     from .data.store import DataError
     from .runtime.files import write_json_atomic
     from .runtime.provenance import CPUShare, versions
@@ -323,7 +324,7 @@ def collect(
             requests = paper_requests(seed)
         else:
             names = list(TRAINING_TERRAINS) if terrain == "all" else _terrain_list(terrain)
-            sources = COLLECT_SOURCES if source == "both" else (source,)
+            sources = DEMO_SOURCES if source == "both" else (source,)
             requests = [CollectionRequest(t, s, episodes, seed) for t in names for s in sources]
         t0, share = time.perf_counter(), CPUShare()
         with _executor(executor, address):

@@ -1,8 +1,8 @@
 """`excavrl collect`: demonstrations over worker processes, committed as they finish.
 
 Every episode is determined by its (terrain, source, seed): seeds are `base_seed + i`
-for scripted demonstrations and `base_seed + TELEOP_SEED_OFFSET + i` for simulated
-teleoperation, so the data do not depend on the worker count. A worker commits each
+for scripted demonstrations and `base_seed + TELEOP_SEED_BASE + i` for simulated
+teleoperation (`runtime.seeds`), so the data do not depend on the worker count. A worker commits each
 finished episode to staging itself (atomic rename); a kill (even SIGKILL) loses only the
 episodes in flight, and the same command run again collects only the missing seeds.
 The Minari datasets are brought up to date from staging at the end (and by any later
@@ -19,13 +19,13 @@ import numpy as np
 
 from ..envs.config import physics_key
 from ..runtime.parallel import default_workers, env_for, run_tasks
+from ..runtime.seeds import SCRIPTED_SEED_BASE, TELEOP_SEED_BASE
 from ..terrains import TRAINING_TERRAINS, get_terrain
+from .episodes import DEMO_SOURCES
 from .recording import record_episode
 from .store import affected_dataset_ids, as_data_dir, commit_episode, staged_episodes, sync_dataset
 from .summary import episode_stats
 
-COLLECT_SOURCES = ("scripted", "teleop")
-TELEOP_SEED_OFFSET = 1_000_000
 PAPER_PRESET = {"scripted": 100, "teleop": 20}  # per training terrain (the paper's datasets)
 
 
@@ -40,15 +40,15 @@ class CollectionRequest:
 
     def __post_init__(self) -> None:
         get_terrain(self.terrain)
-        if self.source not in COLLECT_SOURCES:
-            raise ValueError(f"Unknown source {self.source!r}. Valid: {', '.join(COLLECT_SOURCES)}.")
+        if self.source not in DEMO_SOURCES:
+            raise ValueError(f"Unknown source {self.source!r}. Valid: {', '.join(DEMO_SOURCES)}.")
         if self.episodes < 0:
             raise ValueError(f"episodes={self.episodes} must be >= 0.")
         if self.base_seed < 0:
             raise ValueError(f"seed={self.base_seed} must be >= 0.")
 
     def seeds(self) -> list[int]:
-        offset = self.base_seed + (TELEOP_SEED_OFFSET if self.source == "teleop" else 0)
+        offset = self.base_seed + (TELEOP_SEED_BASE if self.source == "teleop" else SCRIPTED_SEED_BASE)
         return [offset + i for i in range(self.episodes)]
 
 
@@ -170,7 +170,7 @@ def check_extraction(terrains: list[str], episodes: int, workers: int, base_seed
     The error of an episode is the per-step x-z distance between the recorded and the
     replayed wrist path (m), over their common length; pitch separately (rad).
     """
-    seeds = [base_seed + TELEOP_SEED_OFFSET + i for i in range(episodes)]
+    seeds = [base_seed + TELEOP_SEED_BASE + i for i in range(episodes)]
     tasks = [(t, s) for t in terrains for s in seeds]
     rows = run_tasks(_extraction_one, tasks, workers, "extraction replay")
     out = {"episodes": len(rows), "per_terrain": {}, "definition": check_extraction.__doc__.split("\n\n")[1]}

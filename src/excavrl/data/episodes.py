@@ -33,7 +33,10 @@ INFO_FIELDS: dict[str, tuple[int, ...]] = {
     "jammed": (),
     "success": (),
 }
-SOURCES = ("scripted", "teleop", "policy", "imported")
+# Where an episode came from. The demonstrators (`collect`, the datasets the pipeline trains on):
+# "scripted" (the scripted demonstrator) and "teleop" (the simulated operator, or a person with `excavrl teleop`).
+DEMO_SOURCES = ("scripted", "teleop")
+SOURCES = (*DEMO_SOURCES, "policy", "imported")  # and online fine-tuning episodes, imported robot logs
 EPISODE_FORMAT_VERSION = 1
 
 

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..primitives import VELOCITY_LIMITS as LIMIT
+from ..runtime.seeds import HUMAN_TELEOP_SEED_BASE
 
 KEY_UP, KEY_DOWN, KEY_RIGHT, KEY_LEFT = 265, 264, 262, 263
 KEY_PAGE_UP, KEY_PAGE_DOWN, KEY_HOME, KEY_ENTER = 266, 267, 268, 257
@@ -34,7 +35,6 @@ KEY_PAGE_UP, KEY_PAGE_DOWN, KEY_HOME, KEY_ENTER = 266, 267, 268, 257
 KEY_BINDINGS = {KEY_RIGHT: (0, 1), KEY_LEFT: (0, -1), KEY_UP: (1, 1), KEY_DOWN: (1, -1),
                 KEY_PAGE_UP: (2, 1), KEY_PAGE_DOWN: (2, -1)}
 NOTCH = np.array([0.02, 0.005, 0.1])  # m/s, m/s, rad/s per key press
-TELEOP_HUMAN_SEED_OFFSET = 2_000_000  # seeds of human episodes (simulated operator: 1_000_000)
 
 
 @dataclass
@@ -184,7 +184,7 @@ def run_teleop(terrain: str, episodes: int, data_dir=None, base_seed: int = 0, v
     keyboard = keyboard or KeyboardMapping()
     pilot = HumanTeleop(env, keyboard, viewer_factory, Gamepad.open_if_present(), realtime, printer)
     used = {ep.seed for ep in staged_episodes(dd, terrain, "teleop")}
-    seed = TELEOP_HUMAN_SEED_OFFSET + base_seed
+    seed = HUMAN_TELEOP_SEED_BASE + base_seed
     paths = []
     try:
         for _ in range(episodes):

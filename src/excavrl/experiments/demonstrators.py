@@ -5,7 +5,7 @@ different beds and first contact points), and on a particle terrain the start de
 lot: on wood blocks the scripted demonstrator's mean return over 12 seeds moved from
 -51 (its dataset's seeds) to -82 (the teleop dataset's seeds). Comparing the two
 datasets' means therefore mostly compares their seeds. Here both demonstrators run on
-the same seeds (those of the teleop dataset: `base_seed + TELEOP_SEED_OFFSET + i`, so the
+the same seeds (those of the teleop dataset: `base_seed + TELEOP_SEED_BASE + i`, so the
 teleop side is exactly that dataset's episodes) and the verdict rests on the per-seed
 return difference, teleop minus scripted, with a 95% percentile bootstrap interval.
 With a log path every finished episode is appended to it, so a killed comparison
@@ -18,15 +18,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data.collect import TELEOP_SEED_OFFSET, make_source_policy
+from ..data.collect import make_source_policy
+from ..data.episodes import DEMO_SOURCES
 from ..envs.config import physics_key
 from ..policies.rollout import run_episode
 from ..runtime.episode_log import run_resumable
 from ..runtime.parallel import env_for, run_tasks
+from ..runtime.seeds import TELEOP_SEED_BASE
 from .evaluate import trial_metrics
 from .stats import bootstrap_ci, cell_stats
-
-SOURCES = ("scripted", "teleop")
 
 
 def _task_key(task: tuple) -> str:
@@ -81,20 +81,20 @@ def compare_sources(terrains: list[str], episodes: int, workers: int, base_seed:
     """
     if episodes < 2:
         raise ValueError(f"episodes={episodes}: a paired interval needs at least 2 seeds per terrain.")
-    seeds = [base_seed + TELEOP_SEED_OFFSET + i for i in range(episodes)]
-    tasks = [(t, s, seed) for t in terrains for seed in seeds for s in SOURCES]
+    seeds = [base_seed + TELEOP_SEED_BASE + i for i in range(episodes)]
+    tasks = [(t, s, seed) for t in terrains for seed in seeds for s in DEMO_SOURCES]
     rows = _run(tasks, workers, log_path)
     report: dict = {"seeds": seeds, "terrains": {}, "definition": __doc__.split("\n\n")[1]}
     for t in terrains:
-        by = {s: {r["seed"]: r for r in rows if r["terrain"] == t and r["source"] == s} for s in SOURCES}
+        by = {s: {r["seed"]: r for r in rows if r["terrain"] == t and r["source"] == s} for s in DEMO_SOURCES}
         diff = np.array([by["teleop"][seed]["return"] - by["scripted"][seed]["return"] for seed in seeds])
         low, high, _ = bootstrap_ci(diff)
         report["terrains"][t] = {
-            **{s: _source_stats(list(by[s].values())) for s in SOURCES},
+            **{s: _source_stats(list(by[s].values())) for s in DEMO_SOURCES},
             "return_difference_mean": float(diff.mean()),
             "return_difference_ci95": [low, high],
             "teleop_better_on_seeds": int(np.sum(diff > 0)),
             "verdict": paired_verdict(low, high),
-            "episodes": [by[s][seed] for seed in seeds for s in SOURCES],
+            "episodes": [by[s][seed] for seed in seeds for s in DEMO_SOURCES],
         }
     return report

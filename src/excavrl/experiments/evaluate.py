@@ -5,7 +5,7 @@ A *policy spec* names what to run, so worker processes can build it themselves:
     {"kind": "demonstrator", "name": "scripted" | "teleop"}  (the datasets' demonstrators)
     {"kind": "checkpoint", "path": <checkpoint dir>, "z_demo": [floats] | None, "weights": sha256}
     (`checkpoint_spec` builds the last: the weights' hash keys logged trials to these weights)
-Trial i of a terrain always uses seed EVAL_SEED_OFFSET + i (the same bed and first
+Trial i of a terrain always uses seed EVAL_SEED_BASE + i (the same bed and first
 contact point for every method): comparisons between methods are paired. Trials run on
 the evaluation beds only (`bed_split="evaluation"`): no bed that produced demonstrations
 or fine-tuning episodes is ever evaluated on.
@@ -22,13 +22,14 @@ from ..policies.rollout import run_episode
 from ..runtime.episode_log import run_resumable
 from ..runtime.files import short_hash
 from ..runtime.parallel import env_for, run_tasks
+from ..runtime.seeds import EVAL_SEED_BASE
 
-EVAL_SEED_OFFSET = 5_000_000  # disjoint from collection (0.., 1_000_000.., 2_000_000..)
 _POLICIES: dict[str, object] = {}
 
 
 def eval_seeds(trials: int, offset: int = 0) -> list[int]:
-    return [EVAL_SEED_OFFSET + offset + i for i in range(trials)]
+    """The env seeds of trials offset .. offset + trials - 1 (the same for every method; `runtime.seeds`)."""
+    return [EVAL_SEED_BASE + offset + i for i in range(trials)]
 
 
 def checkpoint_spec(path: str | Path, z_demo) -> dict:

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..data.episodes import DEMO_SOURCES
 from ..runtime.executor import current_executor, record_tasks
 from ..runtime.files import short_hash, write_json_atomic
 from ..runtime.parallel import default_workers, run_tasks, torch_threads
@@ -349,7 +350,7 @@ class Pipeline:
                 # them is paired: on a particle terrain the bed and contact point move a
                 # demonstrator's mean return by more than the methods differ (docs/data.md).
                 if terrain in c.training_terrains:
-                    for source in ("scripted", "teleop") if c.teleop_episodes else ("scripted",):
+                    for source in DEMO_SOURCES if c.teleop_episodes else ("scripted",):
                         runs[(terrain, f"demos_{source}", None)] = (terrain, {"kind": "demonstrator",
                                                                               "name": source}, None)
                 methods = [("general", None), ("general_finetuned", terrain)]
@@ -543,7 +544,7 @@ def _episodes_of(out: Path, seeds: dict, terrain: str, source: str | None = None
     """The run's staged episodes of `terrain` whose seeds the config asked for (`seeds[(terrain, source)]`)."""
     from ..data.store import staged_episodes
 
-    sources = ("scripted", "teleop") if source is None else (source,)
+    sources = DEMO_SOURCES if source is None else (source,)
     return [ep for s in sources for ep in staged_episodes(Path(out) / "data", terrain, s)
             if ep.seed in seeds.get((terrain, s), ())]
 
@@ -650,9 +651,10 @@ def _online_collector(terrain: str, seed: int):
     """`collect(policy, n)` for fine-tuning: episodes of the current policy on `terrain`."""
     from ..data.recording import record_episode
     from ..runtime.parallel import env_for
+    from ..runtime.seeds import online_seed_base
 
     counter = {"i": 0}
-    base = 3_000_000 + 10_000 * seed  # online seeds: disjoint from data (0.., 1e6, 2e6) and evaluation (5e6)
+    base = online_seed_base(seed)  # disjoint from the data's seeds and the evaluation's (`runtime.seeds`)
 
     def collect(policy, n: int) -> list:
         out = []
@@ -673,7 +675,7 @@ def _sim_key(terrains: tuple[str, ...]) -> dict:
 def _demonstrator_versions() -> dict:
     from ..data.collect import make_source_policy
 
-    return {src: make_source_policy(src).version for src in ("scripted", "teleop")}
+    return {src: make_source_policy(src).version for src in DEMO_SOURCES}
 
 
 def _jsonable(obj):
