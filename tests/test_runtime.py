@@ -84,3 +84,14 @@ def test_tree_memory_counts_a_grandchild_that_getrusage_would_miss():
     peak = memory.stop()
     assert peak - before > 120, (before, peak)
     assert memory.stop() == peak  # stopping twice keeps the peak
+
+
+def test_versions_name_the_package_version_written_once():
+    import tomllib
+    from pathlib import Path
+
+    import excavrl
+
+    pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
+    assert "version" in pyproject["project"]["dynamic"] and "version" not in pyproject["project"]
+    assert provenance.versions()["excavrl"] == excavrl.__version__

@@ -2,7 +2,7 @@
 
 import gymnasium as _gym
 
-__version__ = "0.1.0"
+__version__ = "0.1.0"  # the package version (pyproject.toml reads it from here)
 
 if "excavrl/Penetration-v0" not in _gym.registry:
     _gym.register(

@@ -14,8 +14,11 @@ from .files import write_atomic, write_json_atomic  # noqa: F401
 
 
 def versions() -> dict:
-    out = {"python": platform.python_version(), "platform": platform.platform()}
-    for pkg in ("excavrl", "mujoco", "gymnasium", "numpy"):
+    from .. import __version__
+
+    out = {"python": platform.python_version(), "platform": platform.platform(),
+           "excavrl": __version__}  # the code that ran (an installed copy's metadata may be another)
+    for pkg in ("mujoco", "gymnasium", "numpy"):
         try:
             out[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
