@@ -238,3 +238,147 @@ def test_reproduce_on_a_full_disk_says_what_to_do(tmp_path, monkeypatch):
     text = " ".join(result.output.split())
     assert "No space left on device" in text and "is full: free some space" in text and "kept" in text
 
+
+
+# --- every command: its help, the CLI's conventions, and a real minimal call ---------------------------
+
+def _command_paths(group=None, prefix=()) -> list[tuple[str, ...]]:
+    import typer
+
+    group = group or typer.main.get_command(app)
+    paths = []
+    for name, cmd in group.commands.items():
+        if hasattr(cmd, "commands"):
+            paths += _command_paths(cmd, (*prefix, name))
+        else:
+            paths.append((*prefix, name))
+    return sorted(paths)
+
+
+# Every command, and where its real (minimal) call is tested besides `--help` below; a new
+# command fails `test_every_command_is_listed` until it is added here with its smoke test.
+SMOKE_TESTED = {
+    ("terrains",): "test_terrains_lists_every_terrain",
+    ("check-sim",): "test_check_sim_writes_the_json_report",
+    ("bench", "sim"): "test_bench_sim_reports_wall_and_cpu_realtime_factors",
+    ("bench", "beds"): "test_bench_beds_settles_a_strip_and_measures_whether_it_stays_still",
+    ("bench", "train"): "help only (a fixed-size benchmark of about a minute)",
+    ("render",): "test_render_writes_a_filmstrip",
+    ("episode",): "test_episode_smoke_and_unknown_terrain_exit_code",
+    ("collect",): "test_the_data_and_learning_commands_on_sand",
+    ("teleop",): "test_single_terrain_commands_refuse_a_list (it needs a person at the viewer)",
+    ("import",): "test_missing_inputs_are_errors_naming_the_path (tests/test_data_import.py: real logs)",
+    ("data", "summary"): "test_the_data_and_learning_commands_on_sand",
+    ("data", "check-extraction"): "test_data_check_extraction_on_one_sand_episode",
+    ("data", "compare-sources"): "tests/test_demonstrators.py",
+    ("reproduce",): "tests/test_reproduce.py, tests/test_plan.py; test_reproduce_out_defaults_to_the_presets_folder",
+    ("train-encoders",): "test_the_data_and_learning_commands_on_sand",
+    ("train",): "test_the_data_and_learning_commands_on_sand",
+    ("finetune",): "test_missing_inputs_are_errors_naming_the_path (tests/test_reproduce.py: the tiny pipeline)",
+    ("evaluate",): "test_the_data_and_learning_commands_on_sand",
+}
+
+
+def test_every_command_is_listed():
+    assert _command_paths() == sorted(SMOKE_TESTED)
+
+
+@pytest.mark.parametrize("path", sorted(SMOKE_TESTED), ids=" ".join)
+def test_every_command_has_help(path):
+    result = runner.invoke(app, [*path, "--help"])
+    assert result.exit_code == 0, result.output
+    assert "Usage:" in result.output
+
+
+def test_shell_completion_is_on():
+    result = runner.invoke(app, ["--help"])
+    assert "--install-completion" in result.output
+
+
+@pytest.mark.parametrize("args", [
+    ["episode", "--policy", "greedy"],
+    ["render", "--policy", "greedy"],
+    ["collect", "--source", "robot"],
+    ["collect", "--preset", "huge"],
+    ["train", "--out", "o", "--encoders", "e", "--algo", "dqn"],
+    ["reproduce", "--preset", "huge"],
+    ["check-sim", "--executor", "spark"],
+])
+def test_choices_are_validated_and_listed(args):
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2
+    assert "Invalid value" in result.output and args[-1] in result.output
+
+
+def test_terrain_all_is_every_terrain_and_training_the_training_terrains():
+    from excavrl.cli import _terrain_list
+    from excavrl.terrains import TRAINING_TERRAINS, terrain_names
+
+    assert _terrain_list("all") == list(terrain_names())
+    assert _terrain_list("training") == list(TRAINING_TERRAINS)
+    assert _terrain_list("sand, wood_blocks") == ["sand", "wood_blocks"]
+    with pytest.raises(ValueError, match="Valid terrains"):
+        _terrain_list("sand,lava")
+
+
+@pytest.mark.parametrize("command", [["episode"], ["render"], ["teleop"], ["evaluate", "--policy", "scripted"],
+                                     ["finetune", "--policy", ".", "--out", "o"]])
+def test_single_terrain_commands_refuse_a_list(command):
+    result = runner.invoke(app, [*command, "--terrain", "sand,wood_blocks"])
+    assert result.exit_code == 2 and "one terrain" in result.output, result.output
+
+
+def test_missing_inputs_are_errors_naming_the_path(tmp_path):
+    missing = tmp_path / "no-such"
+    cases = [
+        ["data", "summary", "--data-dir", str(missing)],
+        ["train-encoders", "--out", str(tmp_path / "run"), "--data-dir", str(missing)],
+        ["train", "--out", str(tmp_path / "run"), "--encoders", str(tmp_path), "--data-dir", str(missing)],
+        ["finetune", "--policy", str(missing), "--out", str(tmp_path / "ft"), "--terrain", "sand"],
+        ["evaluate", "--policy", str(missing), "--terrain", "sand"],
+        ["import", str(missing), "--terrain", "sand", "--data-dir", str(tmp_path / "data")],
+        ["reproduce", "--plan", "--out", str(missing)],
+        ["reproduce", "--summarize", "--out", str(missing)],
+    ]
+    for args in cases:
+        result = runner.invoke(app, args)
+        text = "".join(result.output.split())  # rich wraps long paths
+        assert result.exit_code == 2, (args, result.output)
+        assert "no-such" in text, (args, result.output)
+    assert not missing.exists()  # `data summary` used to write into it
+    assert not (tmp_path / "data").exists()
+
+
+def test_reproduce_out_defaults_to_the_presets_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for preset in ("tiny", "standard"):
+        result = runner.invoke(app, ["reproduce", "--preset", preset, "--plan"])
+        assert result.exit_code == 2 and f"runs/{preset}" in result.output, result.output
+
+
+def test_data_check_extraction_on_one_sand_episode(tmp_path):
+    out = tmp_path / "extraction.json"
+    result = runner.invoke(app, ["data", "check-extraction", "--terrain", "sand", "--episodes", "1", "--workers", "1",
+                                 "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    assert json.loads(out.read_text())["episodes"] == 1
+
+
+def test_the_data_and_learning_commands_on_sand(tmp_path):
+    """collect -> data summary -> train-encoders -> train -> evaluate, each on a tiny budget."""
+    data = str(tmp_path / "data")
+    steps = [
+        ["collect", "--terrain", "sand", "--source", "both", "--episodes", "2", "--workers", "1", "--data-dir", data],
+        ["data", "summary", "--data-dir", data],
+        ["train-encoders", "--terrain", "sand", "--steps", "2", "--out", str(tmp_path / "enc"), "--data-dir", data],
+        ["train", "--algo", "bc", "--terrain", "sand", "--steps", "2", "--encoders", str(tmp_path / "enc"),
+         "--out", str(tmp_path / "bc"), "--data-dir", data],
+        ["evaluate", "--policy", str(tmp_path / "bc"), "--terrain", "sand", "--episodes", "1", "--workers", "1",
+         "--data-dir", data, "--json", str(tmp_path / "eval.json")],
+    ]
+    for args in steps:
+        result = runner.invoke(app, args)
+        assert result.exit_code == 0, (args, result.output)
+    assert (tmp_path / "data" / "summary").is_dir()
+    assert (tmp_path / "enc" / "encoders").is_dir() and (tmp_path / "bc" / "checkpoints").is_dir()
+    assert len(json.loads((tmp_path / "eval.json").read_text())["trials"]) == 1

@@ -6,6 +6,8 @@ import errno
 import json
 import os
 from contextlib import contextmanager
+from enum import Enum
+from pathlib import Path
 
 # Headless rendering by default (MuJoCo reads this when it is first imported).
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -16,22 +18,70 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from .data.episodes import DEMO_SOURCES
+from .experiments.reproduce import PRESETS
+from .policies.baselines import POLICIES
+from .runtime.executor import EXECUTORS
+
+
+def _choices(name: str, values) -> type[Enum]:
+    """A str Enum of `values` (typer validates an Enum option and lists its values in --help)."""
+    return Enum(name, {v: v for v in values}, type=str)
+
+
+PolicyName = _choices("PolicyName", POLICIES)
+Source = _choices("Source", (*DEMO_SOURCES, "both"))
+Algo = _choices("Algo", ("iql", "bc"))
+Preset = _choices("Preset", PRESETS)
+CollectPreset = _choices("CollectPreset", ("paper",))
+ExecutorKind = _choices("ExecutorKind", EXECUTORS)
+
 app = typer.Typer(help="excavrl: bucket penetration into terrains of rigid objects.",
-                  no_args_is_help=True, add_completion=False)
+                  no_args_is_help=True, add_completion=True)
 bench_app = typer.Typer(help="Speed benchmarks (print a table, write JSON).", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
 console = Console()
 
 
+TERRAINS_HELP = ("Terrain ids (comma list), 'training' (the training terrains) or 'all' (every terrain "
+                 "`excavrl terrains` lists).")
+TERRAIN_HELP = "Terrain id (`excavrl terrains` lists them)."
+DATA_DIR_HELP = "Data folder (default: $EXCAVRL_DATA_DIR, else the user data folder)."
+
+
 def _terrain_list(terrain: str) -> list[str]:
-    from .terrains import get_terrain, terrain_names
+    """The terrains a --terrain value names: ids, 'training' or 'all' (the same in every command)."""
+    from .terrains import TRAINING_TERRAINS, get_terrain, terrain_names
 
     if terrain == "all":
         return list(terrain_names())
+    if terrain == "training":
+        return list(TRAINING_TERRAINS)
     names = [t.strip() for t in terrain.split(",") if t.strip()]
+    if not names:
+        raise ValueError(f"--terrain {terrain!r} names no terrain; give ids, 'training' or 'all'.")
     for n in names:
         get_terrain(n)
     return names
+
+
+def _one_terrain(terrain: str) -> str:
+    """A --terrain value that must name exactly one terrain."""
+    from .terrains import get_terrain
+
+    if "," in terrain or terrain in ("all", "training"):
+        raise ValueError(f"--terrain {terrain!r}: this command runs on one terrain; give one id "
+                         "(`excavrl terrains` lists them).")
+    get_terrain(terrain)
+    return terrain
+
+
+def _existing(path: str | Path, option: str, fix: str) -> Path:
+    """`path` if it exists; else end the command with an error naming the option, the path and the fix."""
+    p = Path(path).expanduser()
+    if not p.exists():
+        _fail(FileNotFoundError(f"{option} {p}: no such file or folder. {fix}"))
+    return p
 
 
 def _write_report(json_path: str | None, report: dict) -> None:
@@ -50,21 +100,21 @@ def _fail(exc: Exception) -> None:
 
 
 WORKERS_HELP = "Tasks at once (default: the CPUs this process may use; with --executor ray, the cluster's CPUs)."
-ExecutorOption = Annotated[str | None, typer.Option(
+ExecutorOption = Annotated[ExecutorKind | None, typer.Option(
     "--executor", help="Where the tasks run: local (worker processes here) | ray (a Ray cluster; needs "
-                       "excavrl[ray]). Default: $EXCAVRL_EXECUTOR, else local.")]
+                       "excavrl\\[ray]). Default: $EXCAVRL_EXECUTOR, else local.")]
 AddressOption = Annotated[str | None, typer.Option(
     "--address", help="With --executor ray: the cluster's head, HOST:PORT, or 'auto' (this node's cluster). "
                       "Default: $RAY_ADDRESS, else a new cluster of this machine.")]
 
 
 @contextmanager
-def _executor(kind: str | None, address: str | None):
+def _executor(kind: ExecutorKind | None, address: str | None):
     """Run the block's tasks on the executor asked for; a worker's death ends the command with its message."""
     from .runtime.executor import ExecutorError, WorkerDied, make_executor, use_executor
 
     try:
-        ex = make_executor(kind, address)
+        ex = make_executor(None if kind is None else kind.value, address)
     except ExecutorError as exc:
         _fail(exc)
     try:
@@ -100,7 +150,7 @@ def terrains() -> None:
 def check_sim_cmd(
     episodes: Annotated[int, typer.Option(help="Episodes per policy per terrain.")] = 20,
     random_episodes: Annotated[int, typer.Option(help="Random-action episodes in total.")] = 200,
-    terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all'.")] = "all",
+    terrain: Annotated[str, typer.Option(help=TERRAINS_HELP)] = "all",
     workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
     executor: ExecutorOption = None,
     address: AddressOption = None,
@@ -155,14 +205,14 @@ def check_sim_cmd(
 @bench_app.command("sim")
 def bench_sim_cmd(
     episodes: Annotated[int, typer.Option(help="Scripted episodes per terrain.")] = 3,
-    terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all'.")] = "all",
+    terrain: Annotated[str, typer.Option(help=TERRAINS_HELP)] = "all",
     workers: Annotated[int, typer.Option(help="Terrains measured at once (1: each alone, the cleanest timing).")]
     = 1,
     executor: ExecutorOption = None,
     address: AddressOption = None,
     json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
     compare: Annotated[str | None, typer.Option(
-        help="An earlier `bench sim --json` report (same machine): print its factors beside this run's.")] = None,
+        help="An earlier `bench sim --json` report (same hardware): print its factors beside this run's.")] = None,
     scene: Annotated[list[str] | None, typer.Option(
         help="Override a scene field, FIELD=VALUE (repeatable), e.g. --scene timestep_s=0.001.")] = None,
 ) -> None:
@@ -208,7 +258,8 @@ def bench_sim_cmd(
 
 @bench_app.command("beds")
 def bench_beds_cmd(
-    terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all' (particle terrains).")] = "all",
+    terrain: Annotated[str, typer.Option(help=TERRAINS_HELP + " The continua among them have no beds: skipped.")]
+    = "all",
     scene: Annotated[list[str] | None, typer.Option(
         help="Override a scene field, FIELD=VALUE (repeatable), e.g. --scene timestep_s=0.001.")] = None,
     still_seconds: Annotated[float, typer.Option(help="Seconds the settled bed is left alone.")] = 0.5,
@@ -240,8 +291,8 @@ def bench_beds_cmd(
 
 @app.command()
 def render(
-    terrain: Annotated[str, typer.Option(help="Terrain id.")] = "marble_chips",
-    policy: Annotated[str, typer.Option(help="vertical_downward | scripted | random")] = "scripted",
+    terrain: Annotated[str, typer.Option(help=TERRAIN_HELP)] = "marble_chips",
+    policy: Annotated[PolicyName, typer.Option(help="The policy that drives the bucket.")] = PolicyName.scripted,
     out: Annotated[str, typer.Option(help=".png filmstrip, .mp4 video, or a folder of PNGs.")] = "penetration.png",
     seed: Annotated[int, typer.Option(help="Episode seed.")] = 0,
     steps: Annotated[int, typer.Option(help="Stop after this many agent steps (0: whole episode).")] = 0,
@@ -253,8 +304,8 @@ def render(
     if steps < 0 or frames < 1:
         _fail(ValueError("--steps must be >= 0 and --frames >= 1."))
     try:
-        _terrain_list(terrain)
-        result = render_episode(terrain, policy, out, seed, max_steps=steps or None, n_strip=frames)
+        _one_terrain(terrain)
+        result = render_episode(terrain, policy.value, out, seed, max_steps=steps or None, n_strip=frames)
     except (ValueError, RuntimeError) as exc:
         _fail(exc)
     console.print(f"wrote {result['out']} ({result['frames']} frames; "
@@ -264,8 +315,8 @@ def render(
 
 @app.command()
 def episode(
-    terrain: Annotated[str, typer.Option(help="Terrain id.")] = "sand",
-    policy: Annotated[str, typer.Option(help="vertical_downward | scripted | random")] = "scripted",
+    terrain: Annotated[str, typer.Option(help=TERRAIN_HELP)] = "sand",
+    policy: Annotated[PolicyName, typer.Option(help="The policy that drives the bucket.")] = PolicyName.scripted,
     seed: Annotated[int, typer.Option(help="Episode seed.")] = 0,
 ) -> None:
     """Run one episode and print its summary as JSON (the quickest smoke test)."""
@@ -277,8 +328,8 @@ def episode(
     from .policies.rollout import run_episode
 
     try:
-        _terrain_list(terrain)
-        pol = make_policy(policy)
+        _one_terrain(terrain)
+        pol = make_policy(policy.value)
     except ValueError as exc:
         _fail(exc)
     env = gym.make("excavrl/Penetration-v0", terrain=terrain)
@@ -287,23 +338,32 @@ def episode(
     console.print_json(json.dumps(result))
 
 
-def _data_dir(data_dir: str | None):
+def _data_dir(data_dir: str | None, *, must_exist: bool = False):
+    """The data folder --data-dir names (None: the default); `must_exist` for commands that only read it."""
     from .data.store import as_data_dir
 
-    return as_data_dir(data_dir)
+    dd = as_data_dir(data_dir)
+    if must_exist:
+        _existing(dd.root, "--data-dir" if data_dir is not None else "The data folder",
+                  "Collect demonstrations into it first (`excavrl collect --data-dir DIR`), or give the "
+                  "folder that holds the datasets with --data-dir.")
+    return dd
 
 
 @app.command()
 def collect(
-    terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all' (training terrains).")] = "all",
-    source: Annotated[str, typer.Option(help="scripted | teleop (the simulated operator) | both")] = "both",
+    terrain: Annotated[str, typer.Option(help=TERRAINS_HELP)] = "training",
+    source: Annotated[Source, typer.Option(help="The demonstrator: scripted, teleop (the simulated operator) or both.")]
+    = Source.both,
     episodes: Annotated[int, typer.Option(help="Episodes per (terrain, source) dataset.")] = 20,
-    preset: Annotated[str | None, typer.Option(help="'paper': 5 terrains x (100 scripted + 20 teleop).")] = None,
+    preset: Annotated[CollectPreset | None, typer.Option(
+        help="paper: the training terrains x (100 scripted + 20 teleop); replaces --terrain, --source, --episodes.")]
+    = None,
     workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
     executor: ExecutorOption = None,
     address: AddressOption = None,
     seed: Annotated[int, typer.Option(help="Base seed (episode i of a dataset uses base + i).")] = 0,
-    data_dir: Annotated[str | None, typer.Option(help="Data folder (default: user data folder).")] = None,
+    data_dir: Annotated[str | None, typer.Option(help=DATA_DIR_HELP)] = None,
     json_path: Annotated[str | None, typer.Option("--json", help="Write the collection report here.")] = None,
 ) -> None:
     """Collect demonstrations into Minari datasets (resumable: rerun to finish)."""
@@ -311,20 +371,16 @@ def collect(
 
     from .data.collect import CollectionRequest, paper_requests
     from .data.collect import collect as run_collect
-    from .data.episodes import DEMO_SOURCES
     from .data.store import DataError
     from .runtime.files import write_json_atomic
     from .runtime.provenance import CPUShare, versions
-    from .terrains import TRAINING_TERRAINS
 
     try:
         if preset is not None:
-            if preset != "paper":
-                raise ValueError(f"Unknown preset {preset!r}; valid: paper.")
             requests = paper_requests(seed)
         else:
-            names = list(TRAINING_TERRAINS) if terrain == "all" else _terrain_list(terrain)
-            sources = DEMO_SOURCES if source == "both" else (source,)
+            names = _terrain_list(terrain)
+            sources = DEMO_SOURCES if source is Source.both else (source.value,)
             requests = [CollectionRequest(t, s, episodes, seed) for t in names for s in sources]
         t0, share = time.perf_counter(), CPUShare()
         with _executor(executor, address):
@@ -351,9 +407,9 @@ def collect(
 
 @app.command()
 def teleop(
-    terrain: Annotated[str, typer.Option(help="Terrain id.")] = "sand",
+    terrain: Annotated[str, typer.Option(help=TERRAIN_HELP)] = "sand",
     episodes: Annotated[int, typer.Option(help="Episodes to drive.")] = 1,
-    data_dir: Annotated[str | None, typer.Option(help="Data folder (default: user data folder).")] = None,
+    data_dir: Annotated[str | None, typer.Option(help=DATA_DIR_HELP)] = None,
 ) -> None:
     """Drive the bucket yourself in the MuJoCo viewer (keys: see `excavrl.data.teleop`)."""
     from .data.store import DataError
@@ -362,7 +418,7 @@ def teleop(
 
     console.print(keys_doc.split("\n\n")[1])
     try:
-        _terrain_list(terrain)
+        _one_terrain(terrain)
         paths = run_teleop(terrain, episodes, _data_dir(data_dir))
     except (ValueError, RuntimeError, DataError) as exc:
         _fail(exc)
@@ -376,14 +432,16 @@ def import_cmd(
     terrain: Annotated[str, typer.Option(help="Terrain id the logs were recorded on.")],
     clip_params: Annotated[bool, typer.Option(help="Clip parameters outside Table 1 (warns) instead of failing.")]
     = False,
-    data_dir: Annotated[str | None, typer.Option(help="Data folder (default: user data folder).")] = None,
+    data_dir: Annotated[str | None, typer.Option(help=DATA_DIR_HELP)] = None,
 ) -> None:
     """Import logs of a real robot into the datasets (validated first; nothing written on error)."""
     from .data.importer import import_logs
     from .data.store import DataError
 
+    for path in paths:
+        _existing(path, "LOG", "Give the CSV or NPZ files of the robot's logs (docs/data.md).")
     try:
-        result = import_logs(paths, terrain, _data_dir(data_dir), clip_params=clip_params)
+        result = import_logs(paths, _one_terrain(terrain), _data_dir(data_dir), clip_params=clip_params)
     except (ValueError, DataError) as exc:
         _fail(exc)
     for w in result.warnings:
@@ -398,18 +456,16 @@ app.add_typer(data_app, name="data")
 
 @data_app.command("summary")
 def data_summary(
-    data_dir: Annotated[str | None, typer.Argument(help="Data folder (default: user data folder).")] = None,
+    data_dir: Annotated[str | None, typer.Option(help=DATA_DIR_HELP)] = None,
     out: Annotated[str | None, typer.Option(help="Where summary.json and the plots go (default: <data>/summary).")]
     = None,
 ) -> None:
     """Per-dataset statistics (JSON) and plots (PNG)."""
-    from pathlib import Path
-
     from .data.store import DataError
     from .data.summary import summarize, summary_table
 
+    dd = _data_dir(data_dir, must_exist=True)
     try:
-        dd = _data_dir(data_dir)
         report = summarize(dd, Path(out) if out else Path(dd.root) / "summary",
                            progress=lambda ds: console.print(f"reading {ds}"))
     except (ValueError, DataError) as exc:
@@ -419,7 +475,7 @@ def data_summary(
 
 @data_app.command("check-extraction")
 def data_check_extraction(
-    terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all'.")] = "sand,wood_blocks",
+    terrain: Annotated[str, typer.Option(help=TERRAINS_HELP)] = "sand,wood_blocks",
     episodes: Annotated[int, typer.Option(help="Simulated-operator episodes per terrain.")] = 20,
     workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
     executor: ExecutorOption = None,
@@ -449,7 +505,7 @@ def data_check_extraction(
 
 @data_app.command("compare-sources")
 def data_compare_sources(
-    terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all'.")] = "sand,wood_blocks",
+    terrain: Annotated[str, typer.Option(help=TERRAINS_HELP)] = "sand,wood_blocks",
     episodes: Annotated[int, typer.Option(help="Shared seeds per terrain (each runs both demonstrators).")] = 24,
     workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
     executor: ExecutorOption = None,
@@ -483,10 +539,11 @@ def data_compare_sources(
 
 @app.command()
 def reproduce(
-    preset: Annotated[str, typer.Option(
+    preset: Annotated[Preset, typer.Option(
         help="quick (minutes) | standard (more data, red mulch unseen) | paper (full scale, fragmented rocks "
-             "unseen) | tiny (CI)")] = "quick",
-    out: Annotated[str, typer.Option(help="Output folder (resumes a run of the same config).")] = "runs/quick",
+             "unseen) | tiny (CI)")] = Preset.quick,
+    out: Annotated[str | None, typer.Option(
+        help="Output folder (resumes a run of the same config). Default: runs/<preset>.")] = None,
     workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
     executor: ExecutorOption = None,
     address: AddressOption = None,
@@ -498,22 +555,22 @@ def reproduce(
                             "(while it runs, or after it was cut short).")] = False,
 ) -> None:
     """Reproduce the paper in simulation: datasets, encoders, BC/IQL, fine-tuning, evaluation, report."""
-    from pathlib import Path
-
     from .experiments.reproduce import Pipeline
     from .experiments.reproduce import preset as get_preset
     from .runtime.parallel import default_workers
 
+    preset = preset.value
+    out = out or str(Path("runs") / preset)
+    if plan or summarize:
+        _existing(out, "--out", "Give the folder of a run started by `excavrl reproduce` (--out, "
+                                "default runs/<preset>).")
     if plan:
         _print_plan(out, workers)
         return
     if summarize:
         _print_summary(out)
         return
-    try:
-        cfg = get_preset(preset)
-    except ValueError as exc:
-        _fail(exc)
+    cfg = get_preset(preset)
     _torch_threads()
     try:
         with _executor(executor, address):
@@ -537,8 +594,6 @@ def reproduce(
 
 def _print_summary(out: str) -> None:
     """`reproduce --summarize`: the evaluation so far as a table, written to <out>/evaluation_summary.json too."""
-    from pathlib import Path
-
     from .experiments.reproduce import summarize_evaluation
     from .runtime.files import write_json_atomic
 
@@ -563,8 +618,6 @@ def _print_summary(out: str) -> None:
 
 def _print_plan(out: str, workers: int) -> None:
     """`reproduce --plan`: the predicted wall times as a table, written to <out>/plan.json too."""
-    from pathlib import Path
-
     from .experiments.plan import DEFAULT_WORKERS, plan_run
     from .runtime.files import write_json_atomic
 
@@ -612,31 +665,32 @@ def _torch_threads() -> None:
     torch.set_num_threads(int(os.environ.get("EXCAVRL_TORCH_THREADS", min(2, usable_cpus()))))
 
 
-def _episodes(terrain: str, data_dir: str | None, sources: str) -> list:
+def _demonstrations(terrain: str, data_dir: str | None) -> list:
+    """The scripted and teleop demonstrations of the terrains --terrain names, from the data folder."""
     from .data.store import staged_episodes
-    from .terrains import TRAINING_TERRAINS
 
-    names = list(TRAINING_TERRAINS) if terrain == "all" else _terrain_list(terrain)
-    eps = [ep for t in names for s in sources.split(",") for ep in staged_episodes(_data_dir(data_dir), t, s)]
+    names = _terrain_list(terrain)
+    dd = _data_dir(data_dir, must_exist=True)
+    eps = [ep for t in names for s in DEMO_SOURCES for ep in staged_episodes(dd, t, s)]
     if not eps:
-        raise ValueError(f"No {sources} episodes of {terrain} in {_data_dir(data_dir).root}; "
-                         "run `excavrl collect` first.")
+        raise ValueError(f"No {' or '.join(DEMO_SOURCES)} episodes of {', '.join(names)} in {dd.root}; "
+                         f"run `excavrl collect --terrain {terrain} --data-dir {dd.root}` first.")
     return eps
 
 
 @app.command("train-encoders")
 def train_encoders_cmd(
     out: Annotated[str, typer.Option(help="Run folder (resumes).")],
-    terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all' (training terrains).")] = "all",
+    terrain: Annotated[str, typer.Option(help=TERRAINS_HELP)] = "training",
     steps: Annotated[int, typer.Option(help="Gradient steps of each VAE.")] = 2000,
-    data_dir: Annotated[str | None, typer.Option(help="Data folder (default: user data folder).")] = None,
+    data_dir: Annotated[str | None, typer.Option(help=DATA_DIR_HELP)] = None,
 ) -> None:
     """Train the two LSTM auto-encoders (z_t, z_demo), then freeze them."""
     from .learning import EncoderConfig, train_encoders
 
     _torch_threads()
     try:
-        train_encoders(_episodes(terrain, data_dir, "scripted,teleop"), out, EncoderConfig(steps=steps),
+        train_encoders(_demonstrations(terrain, data_dir), out, EncoderConfig(steps=steps),
                        progress=True)
     except ValueError as exc:
         _fail(exc)
@@ -647,28 +701,28 @@ def train_encoders_cmd(
 def train(
     out: Annotated[str, typer.Option(help="Run folder (resumes after a kill).")],
     encoders: Annotated[str, typer.Option(help="Frozen encoders folder (from train-encoders).")],
-    algo: Annotated[str, typer.Option(help="iql | bc")] = "iql",
-    terrain: Annotated[str, typer.Option(help="Terrain id, comma list, or 'all' (the general policy).")] = "all",
+    algo: Annotated[Algo, typer.Option(help="iql (implicit Q-learning) or bc (behaviour cloning).")] = Algo.iql,
+    terrain: Annotated[str, typer.Option(
+        help=TERRAINS_HELP + " More than one trains a general policy.")] = "training",
     steps: Annotated[int, typer.Option(help="Gradient updates.")] = 50_000,
     seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
-    data_dir: Annotated[str | None, typer.Option(help="Data folder (default: user data folder).")] = None,
+    data_dir: Annotated[str | None, typer.Option(help=DATA_DIR_HELP)] = None,
 ) -> None:
-    """Train an IQL or BC policy on the demonstrations of one terrain or all training terrains."""
+    """Train an IQL or BC policy on the demonstrations of the terrains --terrain names."""
     from .learning import BCConfig, IQLConfig, load_encoders, train_bc, train_iql
 
     _torch_threads()
     try:
-        if algo not in ("iql", "bc"):
-            raise ValueError(f"Unknown --algo {algo!r}; valid: iql, bc.")
-        eps = _episodes(terrain, data_dir, "scripted,teleop")
-        enc = load_encoders(encoders)
-        if algo == "iql":
+        eps = _demonstrations(terrain, data_dir)
+        enc = load_encoders(_existing(encoders, "--encoders", "Train them first (`excavrl train-encoders --out "
+                                                              "RUN`) and give RUN or RUN/encoders."))
+        if algo is Algo.iql:
             train_iql(eps, out, IQLConfig(steps=steps, seed=seed), encoders=enc, progress=True)
         else:
             train_bc(eps, out, BCConfig(steps=steps, seed=seed), encoders=enc, progress=True)
     except ValueError as exc:
         _fail(exc)
-    console.print(f"{algo} policy in {out} (curves.csv, curves.png, checkpoints/)")
+    console.print(f"{algo.value} policy in {out} (curves.csv, curves.png, checkpoints/)")
 
 
 @app.command()
@@ -679,7 +733,7 @@ def finetune(
     rounds: Annotated[int, typer.Option(help="Online episodes (one per round; the paper: 20).")] = 20,
     demos: Annotated[int, typer.Option(help="Fresh scripted episodes for z_demo on a terrain the policy lacks.")] = 10,
     seed: Annotated[int, typer.Option(help="Seed of the online episodes and action noise.")] = 0,
-    data_dir: Annotated[str | None, typer.Option(help="Data folder (default: user data folder).")] = None,
+    data_dir: Annotated[str | None, typer.Option(help=DATA_DIR_HELP)] = None,
 ) -> None:
     """Online fine-tuning: collect episodes with the current policy, append them, continue IQL."""
     from .data.collect import CollectionRequest
@@ -689,12 +743,13 @@ def finetune(
     from .learning import FinetuneConfig, load_agent
     from .learning import finetune as run_finetune
 
+    _existing(policy, "--policy", "Give an IQL run or checkpoint folder (from `excavrl train --algo iql`).")
     try:
-        _terrain_list(terrain)
+        _one_terrain(terrain)
         agent, enc, meta = load_agent(policy)
         known = set(meta.get("z_demo_by_terrain") or {})
         dd = _data_dir(data_dir)
-        offline = [ep for t in sorted(known) for s in ("scripted", "teleop") for ep in staged_episodes(dd, t, s)]
+        offline = [ep for t in sorted(known) for s in DEMO_SOURCES for ep in staged_episodes(dd, t, s)]
         if terrain not in known:
             run_collect([CollectionRequest(terrain, "scripted", demos)], dd)
             offline += staged_episodes(dd, terrain, "scripted")[:demos]
@@ -708,19 +763,19 @@ def finetune(
 
 @app.command()
 def evaluate(
-    policy: Annotated[str, typer.Option(help="Checkpoint/run folder, or vertical_downward | scripted.")],
-    terrain: Annotated[str, typer.Option(help="Terrain id.")],
+    policy: Annotated[str, typer.Option(
+        help=f"A checkpoint or run folder, or a baseline: {' | '.join(POLICIES)}.")],
+    terrain: Annotated[str, typer.Option(help=TERRAIN_HELP)],
     episodes: Annotated[int, typer.Option(help="Trials (evaluation seeds shared by every method).")] = 10,
     workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
     executor: ExecutorOption = None,
     address: AddressOption = None,
-    data_dir: Annotated[str | None, typer.Option(help="Where the terrain's scripted demos are (for z_demo).")]
-    = None,
+    data_dir: Annotated[str | None, typer.Option(
+        help="Data folder with the terrain's scripted demos, for z_demo (default: $EXCAVRL_DATA_DIR, else the "
+             "user data folder).")] = None,
     json_path: Annotated[str | None, typer.Option("--json", help="Write the trials and statistics here.")] = None,
 ) -> None:
     """Evaluate a policy on the testbed: return, success, jams, duration, contact force."""
-    from pathlib import Path
-
     from .data.store import staged_episodes
     from .experiments.evaluate import checkpoint_spec, eval_seeds
     from .experiments.evaluate import evaluate as run_evaluate
@@ -729,15 +784,19 @@ def evaluate(
     from .runtime.parallel import default_workers
     from .runtime.provenance import versions
 
+    if not Path(policy).exists() and policy not in POLICIES:
+        _fail(FileNotFoundError(f"--policy {policy}: no such checkpoint or run folder, and not a baseline "
+                                f"({', '.join(POLICIES)}). Give the folder `excavrl train --out` wrote, or a "
+                                "baseline's name."))
     try:
-        _terrain_list(terrain)
+        _one_terrain(terrain)
         if Path(policy).exists():
             from .learning import load_agent
 
             _, enc, meta = load_agent(policy)
             z = None
             if enc is not None and terrain not in (meta.get("z_demo_by_terrain") or {}):
-                demos = staged_episodes(_data_dir(data_dir), terrain, "scripted")[: enc.cfg.max_demos]
+                demos = staged_episodes(_data_dir(data_dir, must_exist=True), terrain, "scripted")[: enc.cfg.max_demos]
                 if not demos:
                     raise ValueError(f"The policy has no z_demo for {terrain}: collect scripted demos first "
                                      f"(excavrl collect --terrain {terrain} --source scripted --episodes 10).")
@@ -764,10 +823,10 @@ def evaluate(
 
 @bench_app.command("train")
 def bench_train_cmd(
-    threads: Annotated[int, typer.Option(help="torch threads (this machine: 2 cores).")] = 2,
+    threads: Annotated[int, typer.Option(help="torch threads.")] = 2,
     json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
 ) -> None:
-    """IQL gradient updates per second (batch 256) and GFLOP/s against this machine's matmul peak."""
+    """IQL gradient updates per second (batch 256) and GFLOP/s against the host's measured matmul peak."""
     from .learning.bench import bench_train, summary_rows
 
     report = bench_train(threads=threads)
