@@ -46,7 +46,7 @@ METHODS = ["vertical_downward", "demos_scripted", "demos_teleop", "bc", "iql", "
            "general_finetuned"]
 LEARNED = {"bc", "iql", "iql_finetuned", "general", "general_finetuned"}  # trained: 2 train seeds
 ON_HELD_OUT = {"vertical_downward", "general", "general_finetuned"}
-N_BOOT = 200  # enough for the tests, quick on a shared 2-core machine
+N_BOOT = 200  # enough for the tests, and quick
 
 # Per method: return mean, return std, jam probability, duration (s), mean force (N), max force (N).
 # With these every claim holds: IQL beats BC by far, fine-tuning helps, policies are faster, gentler, jam-free.

@@ -105,7 +105,7 @@ ExecutorOption = Annotated[ExecutorKind | None, typer.Option(
                        "excavrl\\[ray]). Default: $EXCAVRL_EXECUTOR, else local.")]
 AddressOption = Annotated[str | None, typer.Option(
     "--address", help="With --executor ray: the cluster's head, HOST:PORT, or 'auto' (this node's cluster). "
-                      "Default: $RAY_ADDRESS, else a new cluster of this machine.")]
+                      "Default: $RAY_ADDRESS, else a new cluster on the local machine.")]
 
 
 @contextmanager

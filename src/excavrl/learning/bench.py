@@ -70,7 +70,7 @@ from .normalization import Normalizer
 from .transitions import ReplayBuffer, Transitions
 
 OBS_DIM, ACT_DIM, BATCH = 22, 8, 256
-GOAL_UPDATES_PER_S = 250  # issue 4: twice the 120-150 updates/s of a plain eager update on 2 cores
+GOAL_UPDATES_PER_S = 250  # about twice a plain eager update's rate on two threads (docs/learning.md, "Speed")
 
 
 class ReferenceIQL:
@@ -371,7 +371,7 @@ def bench_train(threads: int = 2, updates: int = 200, repeats: int = 5, stacked:
 
     `updates` per timing window, `repeats` windows per variant (interleaved), E in
     `stacked` for the several-agents-per-update variant, `compile` adds torch.compile
-    (10-90 s of compilation on 2 cores), `only` keeps just the named variants. Then the
+    (tens of seconds of compilation), `only` keeps just the named variants. Then the
     matmul ceiling of one agent and of each stack, and `processes` one-thread jobs at once
     for `job_seconds` (default one per core; 0 skips them), single agents and the first stack.
     """

@@ -1,7 +1,7 @@
 """Tasks over the current executor with a progress bar, and one environment per terrain per worker.
 
-Each worker runs single-threaded physics; with two cores, two workers is the measured
-optimum (more only oversubscribes). Results do not depend on the worker count or the
+Each worker runs single-threaded physics, so the default is one worker per CPU this
+process may use (more only oversubscribes). Results do not depend on the worker count or the
 executor (`runtime.executor`): every episode is fully determined by its (terrain,
 policy, seed).
 """
