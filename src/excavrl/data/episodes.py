@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..runtime.provenance import write_atomic
+from ..runtime.files import write_atomic
 
 OBS_DIM = 9
 ACT_DIM = 8
@@ -33,7 +33,10 @@ INFO_FIELDS: dict[str, tuple[int, ...]] = {
     "jammed": (),
     "success": (),
 }
-SOURCES = ("scripted", "teleop", "policy", "imported")
+# Where an episode came from. The demonstrators (`collect`, the datasets the pipeline trains on):
+# "scripted" (the scripted demonstrator) and "teleop" (the simulated operator, or a person with `excavrl teleop`).
+DEMO_SOURCES = ("scripted", "teleop")
+SOURCES = (*DEMO_SOURCES, "policy", "imported")  # and online fine-tuning episodes, imported robot logs
 EPISODE_FORMAT_VERSION = 1
 
 
@@ -122,7 +125,7 @@ def save_npz(ep: Episode, path: str | Path) -> Path:
     arrays["header_json"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
     buf = io.BytesIO()
     np.savez(buf, **arrays)
-    return write_atomic(path, buf.getvalue(), fsync=True)
+    return write_atomic(path, buf.getvalue())
 
 
 def load_npz(path: str | Path) -> Episode:

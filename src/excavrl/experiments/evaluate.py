@@ -5,7 +5,7 @@ A *policy spec* names what to run, so worker processes can build it themselves:
     {"kind": "demonstrator", "name": "scripted" | "teleop"}  (the datasets' demonstrators)
     {"kind": "checkpoint", "path": <checkpoint dir>, "z_demo": [floats] | None, "weights": sha256}
     (`checkpoint_spec` builds the last: the weights' hash keys logged trials to these weights)
-Trial i of a terrain always uses seed EVAL_SEED_OFFSET + i (the same bed and first
+Trial i of a terrain always uses seed EVAL_SEED_BASE + i (the same bed and first
 contact point for every method): comparisons between methods are paired. Trials run on
 the evaluation beds only (`bed_split="evaluation"`): no bed that produced demonstrations
 or fine-tuning episodes is ever evaluated on.
@@ -20,20 +20,20 @@ import numpy as np
 
 from ..policies.rollout import run_episode
 from ..runtime.episode_log import run_resumable
+from ..runtime.files import short_hash
 from ..runtime.parallel import env_for, run_tasks
+from ..runtime.seeds import EVAL_SEED_BASE
 
-EVAL_SEED_OFFSET = 5_000_000  # disjoint from collection (0.., 1_000_000.., 2_000_000..)
 _POLICIES: dict[str, object] = {}
 
 
 def eval_seeds(trials: int, offset: int = 0) -> list[int]:
-    return [EVAL_SEED_OFFSET + offset + i for i in range(trials)]
+    """The env seeds of trials offset .. offset + trials - 1 (the same for every method; `runtime.seeds`)."""
+    return [EVAL_SEED_BASE + offset + i for i in range(trials)]
 
 
 def checkpoint_spec(path: str | Path, z_demo) -> dict:
     """The spec of a policy checkpoint (a checkpoint or run folder), with the hash of its weights."""
-    import hashlib
-
     from ..learning.checkpoint import WEIGHTS_FILE, CheckpointError, latest_checkpoint
 
     path = Path(path).resolve()
@@ -41,7 +41,7 @@ def checkpoint_spec(path: str | Path, z_demo) -> dict:
     if ckpt is None:
         raise CheckpointError(f"{path}: no checkpoint here (expected {WEIGHTS_FILE}, or a run folder with "
                               "checkpoints/step_<N>/).")
-    digest = hashlib.sha256((ckpt / WEIGHTS_FILE).read_bytes()).hexdigest()[:16]
+    digest = short_hash((ckpt / WEIGHTS_FILE).read_bytes())
     return {"kind": "checkpoint", "path": str(path), "z_demo": None if z_demo is None else list(z_demo),
             "weights": digest}
 

@@ -1,7 +1,7 @@
 """Tasks over the current executor with a progress bar, and one environment per terrain per worker.
 
-Each worker runs single-threaded physics; with two cores, two workers is the measured
-optimum (more only oversubscribes). Results do not depend on the worker count or the
+Each worker runs single-threaded physics, so the default is one worker per CPU this
+process may use (more only oversubscribes). Results do not depend on the worker count or the
 executor (`runtime.executor`): every episode is fully determined by its (terrain,
 policy, seed).
 """
@@ -11,15 +11,8 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable
 from contextlib import contextmanager
 
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
-
 from .executor import current_executor
+from .progress import progress_bar
 
 _ENVS: dict = {}
 
@@ -27,11 +20,6 @@ _ENVS: dict = {}
 def default_workers() -> int:
     """How many one-CPU tasks the current executor runs at once (local: the CPUs this process may use)."""
     return current_executor().workers
-
-
-def progress_bar() -> Progress:
-    return Progress("[progress.description]{task.description}", BarColumn(),
-                    MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
 
 
 def env_for(terrain: str, bed_split: str = "training"):
