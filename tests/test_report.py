@@ -21,8 +21,8 @@ from excavrl.experiments import figures as fg
 from excavrl.experiments.report import (
     FAILS,
     HOLDS,
-    HOLDS_CI,
-    HOLDS_MEANS,
+    INCONCLUSIVE,
+    MIN_PAIRED_SEEDS,
     NOT_MEASURED,
     ResultsError,
     evaluate_claims,
@@ -35,6 +35,7 @@ from excavrl.experiments.stats import (
     bootstrap_ci,
     cell_stats,
     iqm,
+    iqm_ci,
     jamming_free_rate,
     paired_difference,
 )
@@ -81,7 +82,8 @@ def make_trials(rng, p: dict, n: int, train_seeds: list) -> list[dict]:
             for i in range(n)]
 
 
-def make_results(overrides: dict | None = None, n: int = 10, seed: int = 0) -> dict:
+def make_results(overrides: dict | None = None, n: int = 20, seed: int = 0) -> dict:
+    """20 trials a cell: enough for a rate of 20/20 to clear 0.8 by its 95% interval (10/10 does not)."""
     """A full results.json payload; overrides[(terrain or None, method)] = {field: value} patch the profiles."""
     overrides = overrides or {}
     rng = np.random.default_rng(seed)
@@ -209,13 +211,9 @@ def test_report_writes_every_file_and_each_parses(tmp_path):
 
 def test_all_claims_hold_on_good_data():
     claims = _claims(make_results())
-    assert claims[1]["verdict"] == HOLDS
-    assert claims[2]["verdict"] == HOLDS_CI  # 20 return points apart, std 3: intervals far apart
-    assert claims[3]["verdict"] == HOLDS_CI
-    assert claims[4]["verdict"] == HOLDS_CI
-    assert claims[5]["verdict"] == HOLDS
-    assert claims[6]["verdict"] == HOLDS
-    assert "Sand (separately): 0/10 jammed" in claims[1]["measured"]
+    assert all(c["verdict"] == HOLDS for c in claims.values()), {i: c["measured"] for i, c in claims.items()}
+    assert "Sand (separately): 0/20 jammed" in claims[1]["measured"]
+    assert "jams iql 0/20, bc 0/20" in claims[2]["measured"]
 
 
 @pytest.mark.parametrize("claim, overrides", [
@@ -248,15 +246,38 @@ def test_claim_thresholds_at_the_boundary():
     claims = _claims(make_results({("red_mulch", "vertical_downward"): {"jam": 0.0},
                                    **{(t, "iql_finetuned"): {"ret": -40.0} for t in ("red_mulch", "wood_blocks")}}))
     assert claims[1]["verdict"] == HOLDS
-    assert claims[4]["verdict"] in (HOLDS_CI, HOLDS_MEANS)
+    assert claims[4]["verdict"] == HOLDS
     assert "improved on 3 of 5" in claims[4]["measured"]
 
 
-def test_close_means_hold_on_means_only():
-    # IQL 1 point above BC with std 10: the means are ordered, the intervals overlap.
+def test_close_means_are_inconclusive():
+    # IQL 1 point above BC with std 10: the means are ordered, the paired interval spans 0.
     claims = _claims(make_results({(None, "bc"): {"ret": -31.0, "ret_sd": 10.0},
                                    (None, "iql"): {"ret": -30.0, "ret_sd": 10.0}}))
-    assert claims[2]["verdict"] == HOLDS_MEANS
+    assert claims[2]["verdict"] == INCONCLUSIVE, claims[2]["measured"]
+
+
+def test_too_few_trials_decide_nothing():
+    # 3 trials a cell: every comparison has too few paired seeds, every rate too wide an interval.
+    claims = _claims(make_results(n=3))
+    assert 3 < MIN_PAIRED_SEEDS
+    for i in (1, 2, 3, 4, 5):
+        assert claims[i]["verdict"] == INCONCLUSIVE, (i, claims[i]["measured"])
+    # 10 plunges all jammed: 10/10 cannot rule out a jam rate under 0.8 (Wilson [0.72, 1]).
+    assert _claims(make_results(n=10))[1]["verdict"] == INCONCLUSIVE
+
+
+def test_one_jammed_trial_cannot_swing_a_return_claim():
+    # IQL 20 above BC on every seed, but one IQL trial on sand jammed at -2600: the mean
+    # difference there turns negative, the IQM of the paired differences does not.
+    results = make_results()
+    trial = results["cells"]["sand"]["iql"]["trials"][0]
+    trial.update({"return": -2600.0, "jammed": True, "success": False})
+    claims = _claims(results)
+    cells = results["cells"]["sand"]
+    assert paired_difference(cells["iql"]["trials"], cells["bc"]["trials"])["mean"] < 0
+    assert claims[2]["verdict"] == HOLDS, claims[2]["measured"]
+    assert "jams iql 1/20, bc 0/20" in claims[2]["measured"]
 
 
 def test_claims_not_measured_without_their_methods():
@@ -316,6 +337,20 @@ def test_bootstrap_resamples_seeds_so_seed_spread_widens_the_interval():
     assert np.isnan(bootstrap_ci([1.0])[0])
 
 
+def test_iqm_interval_contains_the_iqm_and_ignores_one_outlier():
+    rng = np.random.default_rng(7)
+    x = rng.normal(-30.0, 3.0, 30)
+    groups = [i % 3 for i in range(30)]
+    lo, hi = iqm_ci(x, groups)
+    assert lo <= iqm(x) <= hi and hi - lo < 5.0
+    outlier = x.copy()
+    outlier[0] = -2600.0
+    lo_o, hi_o = iqm_ci(outlier, groups)
+    assert lo_o > -40.0 and abs(iqm(outlier) - iqm(x)) < 1.0
+    assert bootstrap_ci(outlier, groups)[0] < -100.0  # the mean's interval is dragged far down
+    assert np.isnan(iqm_ci([1.0])[0])
+
+
 def _trials_on_beds(bed_effect, gain, train_seeds):
     """One trial per (evaluation seed, training seed): the seed's bed effect plus the method's gain."""
     return [{"seed": 5_000_000 + i, "train_seed": ts, "return": float(b + gain + 0.1 * ts)}
@@ -339,15 +374,15 @@ def test_paired_difference_sees_a_consistent_gain_the_cells_intervals_hide():
 
 def test_return_claims_use_the_paired_interval():
     results = make_results()
-    beds = np.random.default_rng(6).normal(-40.0, 20.0, 10)
+    beds = np.random.default_rng(6).normal(-40.0, 20.0, 20)
     for t in TRAINING:  # IQL 2 points above BC on every bed, the bed's spread 20
         for m, gain in (("iql", 2.0), ("bc", 0.0)):
             results["cells"][t][m]["trials"] = [{**tr, "return": r["return"]} for tr, r in
                                                 zip(results["cells"][t][m]["trials"],
                                                     _trials_on_beds(beds, gain, [0]), strict=True)]
     claim = _claims(results)[2]
-    assert claim["verdict"] == HOLDS_CI, claim["measured"]
-    assert "paired +2.00 [+2.00, +2.00] over 10 seeds" in claim["measured"]
+    assert claim["verdict"] == HOLDS, claim["measured"]
+    assert "paired IQM +2.00 [+2.00, +2.00] over 20 seeds" in claim["measured"]
 
 
 def test_cell_stats_hand_computed():
@@ -405,7 +440,7 @@ def test_table_marks_absent_cells_and_mostly_jammed_returns():
     block = dict(table.blocks)["Fragmented rocks"]
     assert block[0][1].endswith("†")  # vertical downward mostly jammed
     assert block[0][4] == "–"  # BC: no dataset on the held-out terrain
-    assert "0/10" in dict(table.blocks)["Sand"][-1][1]  # vertical downward does not jam on sand
+    assert "0/20" in dict(table.blocks)["Sand"][-1][1]  # vertical downward does not jam on sand
 
 
 # ---------------------------------------------------------------- missing inputs and malformed files

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from functools import cache
 from pathlib import Path
-from statistics import NormalDist
 
 import numpy as np
 
@@ -23,7 +22,7 @@ from ..runtime.parallel import env_for, run_tasks
 from ..runtime.provenance import versions, write_json_atomic
 from ..scene.beds import get_strip
 from ..terrains import get_terrain
-from .stats import CONFIDENCE, bootstrap_ci
+from .stats import bootstrap_ci, wilson_ci
 
 FIXED_SEQUENCE_SEED = 12345  # the fixed action sequence of the distribution check
 
@@ -114,15 +113,8 @@ def _ci95(values) -> list[float] | None:
 
 
 def _wilson95(flags) -> list[float] | None:
-    """Wilson score interval of a rate at the project's CONFIDENCE: unlike a bootstrap it
-    stays open at 0 or n of n."""
-    n = len(flags)
-    if n == 0:
-        return None
-    p, z = float(np.mean(flags)), NormalDist().inv_cdf(0.5 + CONFIDENCE / 2)
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return [max(0.0, centre - half), min(1.0, centre + half)]
+    """Wilson score interval of a rate (`stats.wilson_ci`), None for no episodes."""
+    return None if not len(flags) else list(wilson_ci(int(np.sum(flags)), len(flags)))
 
 
 def _ci_text(ci: list[float] | None, digits: int) -> str:

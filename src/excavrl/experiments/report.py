@@ -57,7 +57,7 @@ import numpy as np
 
 from ..runtime.files import write_atomic
 from . import figures as fg
-from .stats import BOOT_SEED, N_BOOT, all_cell_stats, jamming_free_rate, paired_difference, pooled_trials
+from .stats import BOOT_SEED, N_BOOT, all_cell_stats, jamming_free_rate, paired_difference, pooled_trials, wilson_ci
 from .tables import table2, table3, write_table
 
 RESULTS_FILE = "results.json"
@@ -70,11 +70,18 @@ SERVES_MIN_SUCCESS = 0.8  # claim 5: a policy "serves" a terrain with no jam and
 DEMOS = fg.DEMOS
 JAM_FREE_POLICIES = ("iql", "iql_finetuned")  # claim 6: the learned policies compared with the demonstrations
 
-HOLDS_CI = "holds (CI clear)"
-HOLDS_MEANS = "holds on means"
+# Decided before any run was judged by them (docs/report.md, 'The claims and their verdicts'):
+MIN_PAIRED_SEEDS = 5  # a paired comparison on fewer evaluation seeds decides nothing
+MIN_RATE_TRIALS = 10  # "no jam" needs at least this many trials (the paper's trials per cell)
+
 HOLDS = "holds"
 FAILS = "does not hold"
+INCONCLUSIVE = "inconclusive"  # the interval spans the decision, or too few trials
 NOT_MEASURED = "not measured"
+VERDICTS = (HOLDS, FAILS, INCONCLUSIVE, NOT_MEASURED)
+
+# One comparison's outcome (per terrain): won, lost, undecided by the data, or not run.
+WIN, LOSS, OPEN = "win", "loss", "open"
 
 TRIAL_FIELDS = {"seed": "int", "train_seed": "int|null", "return": "number", "success": "bool", "jammed": "bool",
                 "steps": "int", "duration_s": "number>=0", "mean_contact_force_N": "number>=0",
@@ -207,30 +214,27 @@ def load_results(out_dir: str | Path) -> dict:
 
 # ---------------------------------------------------------------- claims
 
-def _count_verdict(outcomes: Sequence[tuple[bool | None, bool]], need: int, with_ci: bool = True) -> str:
-    """Verdict of "at least `need` of these comparisons hold": outcomes are (holds or None if unmeasured,
-    holds with CIs separated)."""
-    measured = [o for o in outcomes if o[0] is not None]
-    wins = sum(bool(o[0]) for o in measured)
-    if not measured:
-        return NOT_MEASURED
-    if wins >= need:
-        if not with_ci:
-            return HOLDS
-        return HOLDS_CI if sum(bool(o[0]) and o[1] for o in measured) >= need else HOLDS_MEANS
-    if wins + len(outcomes) - len(measured) < need:
+def _count_verdict(outcomes: Sequence[str | None], need: int) -> str:
+    """Verdict of "at least `need` of these comparisons are won": holds with `need` wins;
+    does not hold when even every undecided and unmeasured one won could not reach `need`;
+    not measured when only unmeasured ones could; inconclusive otherwise."""
+    wins, undecided = outcomes.count(WIN), outcomes.count(OPEN)
+    unmeasured = sum(o is None for o in outcomes)
+    if wins >= need and outcomes:
+        return HOLDS
+    if wins + undecided + unmeasured < need:
         return FAILS
-    return NOT_MEASURED
+    if wins + undecided < need or not outcomes:
+        return NOT_MEASURED
+    return INCONCLUSIVE
 
 
 def _combine(verdicts: Sequence[str]) -> str:
-    if FAILS in verdicts:
-        return FAILS
-    if NOT_MEASURED in verdicts or not verdicts:
-        return NOT_MEASURED
-    if all(v == HOLDS_CI for v in verdicts):
-        return HOLDS_CI
-    return HOLDS_MEANS if HOLDS_MEANS in verdicts else HOLDS
+    """All of several sub-claims: the weakest verdict wins (fails, not measured, inconclusive, holds)."""
+    for v in (FAILS, NOT_MEASURED, INCONCLUSIVE):
+        if v in verdicts or (v == NOT_MEASURED and not verdicts):
+            return v
+    return HOLDS
 
 
 def _cell(stats: dict, terrain: str, method: str) -> dict | None:
@@ -242,31 +246,46 @@ def _frac(s: dict, rate: str) -> str:
     return f"{round(s[rate] * s['n'])}/{s['n']}"
 
 
-def _higher(a: dict | None, b: dict | None, key: str, lo: str, hi: str) -> tuple[bool | None, bool]:
-    """(a[key] > b[key], a's CI entirely above b's) or (None, False) if either is missing."""
-    if a is None or b is None or a[key] is None or b[key] is None:
-        return None, False
-    sep = a[lo] is not None and b[hi] is not None and a[lo] > b[hi]
-    return a[key] > b[key], sep
+def _rate_at_least(k: int, n: int, bar: float) -> str:
+    """A rate of k in n judged against `bar` by its 95% Wilson interval: won when the whole
+    interval is at or above the bar, lost when it is all below, undecided otherwise."""
+    low, high = wilson_ci(k, n)
+    return WIN if low >= bar else LOSS if high < bar else OPEN
+
+
+def _paired_outcome(p: dict | None) -> str | None:
+    """a better than b (a paired difference a - b > 0) on one terrain: won when the 95%
+    interval of the IQM of the per-seed differences lies above 0, lost when below,
+    undecided when it spans 0 or fewer than MIN_PAIRED_SEEDS seeds were shared."""
+    if p is None:
+        return None
+    if len(p["seeds"]) < MIN_PAIRED_SEEDS:
+        return OPEN
+    return WIN if p["iqm_ci_low"] > 0 else LOSS if p["iqm_ci_high"] < 0 else OPEN
+
+
+def _paired_text(p: dict, digits: int = 2) -> str:
+    return (f"paired IQM {p['iqm']:+.{digits}f} [{p['iqm_ci_low']:+.{digits}f}, {p['iqm_ci_high']:+.{digits}f}] "
+            f"over {len(p['seeds'])} seeds")
 
 
 def _compare_returns(results: dict, stats: dict, terrains: Sequence[str], a: str, b: str) -> tuple[list, list[str]]:
-    """Per terrain: does method a's return mean beat b's, and is the paired difference's
-    interval above zero (both ran on the same evaluation seeds)? With the text."""
+    """Per terrain: is method a's return above b's, judged on the paired difference (both ran
+    on the same evaluation seeds and beds)? With the text; jams are counted beside it."""
     outcomes, parts = [], []
     for t in terrains:
         sa, sb = _cell(stats, t, a), _cell(stats, t, b)
-        if sa is None or sb is None or sa["return_mean"] is None or sb["return_mean"] is None:
-            outcomes.append((None, False))
+        if sa is None or sb is None:
+            outcomes.append(None)
             parts.append(f"{t} not measured")
             continue
         cells = results["cells"][t]
         p = paired_difference(cells[a]["trials"], cells[b]["trials"])
-        clear = p is not None and p["ci_low"] > 0  # nan (one seed) is never clear
-        outcomes.append((sa["return_mean"] > sb["return_mean"], clear))
-        parts.append(f"{t} {a} {sa['return_mean']:.2f} vs {b} {sb['return_mean']:.2f}"
-                     + ("" if p is None else f", paired {p['mean']:+.2f} [{p['ci_low']:+.2f}, {p['ci_high']:+.2f}] "
-                        f"over {len(p['seeds'])} seeds"))
+        o = _paired_outcome(p)
+        outcomes.append(o)
+        parts.append(f"{t} {a} {sa['return_mean']:.2f} vs {b} {sb['return_mean']:.2f} (means), "
+                     + ("no shared seed" if p is None else _paired_text(p)) + f": {o or 'not measured'}; "
+                     f"jams {a} {sa['n_jammed']}/{sa['n']}, {b} {sb['n_jammed']}/{sb['n']}")
     return outcomes, parts
 
 
@@ -277,26 +296,26 @@ def claim_vertical_jams(results: dict, stats: dict) -> dict:
     outcomes, parts = [], []
     for t in rigid:
         s = _cell(stats, t, "vertical_downward")
-        outcomes.append((None if s is None else s["jam_rate"] >= JAM_RATE_JAMS, False))
-        parts.append(f"{t} {'not measured' if s is None else _frac(s, 'jam_rate')}")
+        outcomes.append(None if s is None else _rate_at_least(s["n_jammed"], s["n"], JAM_RATE_JAMS))
+        parts.append(f"{t} {'not measured' if s is None else _frac(s, 'jam_rate') + ': ' + outcomes[-1]}")
     sand = _cell(stats, "sand", "vertical_downward")
-    n_jam = sum(bool(o[0]) for o in outcomes)
-    measured = (f"jam rate >= {JAM_RATE_JAMS:g} on {n_jam} of {len(rigid)} rigid terrains (need {need}): "
+    n_jam = outcomes.count(WIN)
+    measured = (f"jam rate >= {JAM_RATE_JAMS:g} (95% interval) on {n_jam} of {len(rigid)} rigid terrains "
+                f"(need {need}): "
                 + "; ".join(parts) + ". Sand (separately): "
                 + ("not measured" if sand is None else f"{_frac(sand, 'jam_rate')} jammed") + ".")
     return {"id": 1, "claim": f"Vertical downward jams on the rigid-object terrains (jam rate >= {JAM_RATE_JAMS:g}"
             f" on >= {need} of the {len(rigid)} rigid terrains; sand reported separately).",
             "paper": "Table 2: 'Jamming' on all 6 terrains; text: 5 of 6 terrains jam (not sand).",
-            "measured": measured, "verdict": _count_verdict(outcomes, need, with_ci=False) if rigid else NOT_MEASURED}
+            "measured": measured, "verdict": _count_verdict(outcomes, need) if rigid else NOT_MEASURED}
 
 
 def claim_iql_beats_bc(results: dict, stats: dict) -> dict:
     training = results["terrains"]["training"]
     outcomes, parts = _compare_returns(results, stats, training, "iql", "bc")
-    wins = sum(bool(o[0]) for o in outcomes)
-    return {"id": 2, "claim": f"Offline RL (IQL) beats BC on all {len(training)} training terrains (return mean).",
+    return {"id": 2, "claim": f"Offline RL (IQL) beats BC on all {len(training)} training terrains (return).",
             "paper": "Table 2: IQL above BC on all 5 terrains.",
-            "measured": f"IQL above BC on {wins} of {len(training)} (return mean): " + "; ".join(parts) + ".",
+            "measured": f"IQL above BC on {outcomes.count(WIN)} of {len(training)} (paired): " + "; ".join(parts) + ".",
             "verdict": _count_verdict(outcomes, len(training))}
 
 
@@ -305,19 +324,25 @@ def claim_faster_gentler(results: dict, stats: dict) -> dict:
     need = math.ceil(MOST * len(training))
     verdicts, parts = [], []
     for demo in DEMOS:
-        for key, lo, hi, what in (("duration_mean_s", "duration_ci_low_s", "duration_ci_high_s", "faster"),
-                                  ("contact_force_mean_N", "contact_force_ci_low_N", "contact_force_ci_high_N",
-                                   "lower force")):
-            # lower is better: demo's value above the policy's, the demo's CI above the policy's
-            outcomes = [_higher(_cell(stats, t, demo), _cell(stats, t, "iql"), key, lo, hi) for t in training]
+        for key, skip_jammed, what in (("duration_s", True, "faster"), ("mean_contact_force_N", False, "lower force")):
+            # lower is better: the demo's value minus the policy's, paired by evaluation seed
+            outcomes = []
+            for t in training:
+                cells = results["cells"].get(t, {})
+                if _cell(stats, t, demo) is None or _cell(stats, t, "iql") is None:
+                    outcomes.append(None)
+                    continue
+                outcomes.append(_paired_outcome(paired_difference(cells[demo]["trials"], cells["iql"]["trials"],
+                                                                  key=key, skip_jammed=skip_jammed)))
             verdicts.append(_count_verdict(outcomes, need))
-            n_meas = sum(o[0] is not None for o in outcomes)
-            losers = [t for t, o in zip(training, outcomes, strict=True) if o[0] is False]
-            parts.append(f"{what} than {demo} on {sum(bool(o[0]) for o in outcomes)}/{n_meas} measured "
-                         f"(CI sep. {sum(bool(o[0]) and o[1] for o in outcomes)})"
-                         + (f", not on {', '.join(losers)}" if losers else ""))
+            lost = [t for t, o in zip(training, outcomes, strict=True) if o == LOSS]
+            undecided = [t for t, o in zip(training, outcomes, strict=True) if o == OPEN]
+            parts.append(f"{what} than {demo} on {outcomes.count(WIN)}/{sum(o is not None for o in outcomes)} measured"
+                         + (f", slower/harder on {', '.join(lost)}" if lost else "")
+                         + (f", undecided on {', '.join(undecided)}" if undecided else ""))
     return {"id": 3, "claim": "Learned policies (IQL) penetrate faster and with smaller mean contact force than "
-            f"the demonstrations (scripted and teleop), on >= {need} of {len(training)} training terrains each.",
+            f"the demonstrations (scripted and teleop), on >= {need} of {len(training)} training terrains each "
+            "(paired by evaluation seed; duration over non-jammed trials).",
             "paper": "Fig. 'average penetration duration and contact force': RL faster and gentler than the "
             "demonstrations, with exceptions (fine-tuned RL force on wood blocks).",
             "measured": "IQL " + "; ".join(parts) + ".", "verdict": _combine(verdicts)}
@@ -327,10 +352,9 @@ def claim_finetuning(results: dict, stats: dict) -> dict:
     training = results["terrains"]["training"]
     need = math.ceil(FINETUNE_FRACTION * len(training))
     outcomes, parts = _compare_returns(results, stats, training, "iql_finetuned", "iql")
-    wins = sum(bool(o[0]) for o in outcomes)
     return {"id": 4, "claim": f"Fine-tuning improves IQL on >= {need} of {len(training)} training terrains "
-            "(return mean).", "paper": "Table 2: 3 of 5 improved (sand, pea pebbles, marble chips).",
-            "measured": f"improved on {wins} of {len(training)} (return mean): " + "; ".join(parts) + ".",
+            "(return).", "paper": "Table 2: 3 of 5 improved (sand, pea pebbles, marble chips).",
+            "measured": f"improved on {outcomes.count(WIN)} of {len(training)} (paired): " + "; ".join(parts) + ".",
             "verdict": _count_verdict(outcomes, need)}
 
 
@@ -339,17 +363,24 @@ def claim_general(results: dict, stats: dict) -> dict:
     serve, unseen, parts = [], [], []
     for t in [*training, *held_out]:
         s = _cell(stats, t, "general")
+        no_jam = None if s is None else (LOSS if s["n_jammed"] else WIN if s["n"] >= MIN_RATE_TRIALS else OPEN)
         if t in training:
-            serve.append((None if s is None else s["jam_rate"] == 0 and s["success_rate"] >= SERVES_MIN_SUCCESS,
-                          False))
+            success = None if s is None else _rate_at_least(round(s["success_rate"] * s["n"]), s["n"],
+                                                             SERVES_MIN_SUCCESS)
+            serve.append(None if s is None else LOSS if LOSS in (no_jam, success)
+                         else WIN if no_jam == success == WIN else OPEN)
+            o = serve[-1]
         else:
-            unseen.append((None if s is None else s["jam_rate"] == 0, False))
+            unseen.append(no_jam)
+            o = no_jam
         parts.append(f"{t}{' (unseen)' if t in held_out else ''} " + (
-            "not measured" if s is None else f"success {_frac(s, 'success_rate')}, jammed {_frac(s, 'jam_rate')}"))
-    verdict = _combine([_count_verdict(serve, len(serve), with_ci=False),
-                        _count_verdict(unseen, len(unseen), with_ci=False) if unseen else NOT_MEASURED])
+            "not measured" if s is None else
+            f"success {_frac(s, 'success_rate')}, jammed {_frac(s, 'jam_rate')}: {o}"))
+    verdict = _combine([_count_verdict(serve, len(serve)),
+                        _count_verdict(unseen, len(unseen)) if unseen else NOT_MEASURED])
     return {"id": 5, "claim": "One general policy serves all training terrains (no jam, success rate >= "
-            f"{SERVES_MIN_SUCCESS:g} on each) and handles the unseen terrain(s) without jamming (jam rate 0).",
+            f"{SERVES_MIN_SUCCESS:g} by its 95% interval, on each) and handles the unseen terrain(s) without "
+            f"jamming (no jam in >= {MIN_RATE_TRIALS} trials).",
             "paper": "Table 3: the general policy succeeds on all 5 training terrains and on fragmented rocks "
             "without jamming.", "measured": "General policy: " + "; ".join(parts) + ".", "verdict": verdict}
 
@@ -362,14 +393,14 @@ def claim_jamming_free(results: dict, stats: dict) -> dict:
             both = [t for t in training if policy in cells.get(t, {}) and demo in cells.get(t, {})]
             p, d = pooled_trials(cells, both, policy), pooled_trials(cells, both, demo)
             if not p or not d:
-                outcomes.append((None, False))
+                outcomes.append(None)
                 parts.append(f"{policy} vs {demo}: not measured")
                 continue
             # The curves only change at observed maximum forces: checking there checks every limit.
             grid = np.unique([t["max_contact_force_N"] for t in p + d])
             diff = jamming_free_rate(p, grid) - jamming_free_rate(d, grid)
             ok = bool((diff >= 0).all() and (diff > 0).any())
-            outcomes.append((ok, False))
+            outcomes.append(WIN if ok else LOSS)
             worst = int(np.argmin(diff))
             if ok:
                 found = f"at or above everywhere, largest margin {diff.max():+.2f}"
@@ -381,7 +412,7 @@ def claim_jamming_free(results: dict, stats: dict) -> dict:
     return {"id": 6, "claim": "The jamming-free rate of the learned policies (IQL, fine-tuned IQL) is at or above "
             "the demonstrations' at every force limit, and above at some (pooled over the training terrains).",
             "paper": "Fig. 'jamming-free rate vs maximum contact force allowed': RL policies above demonstrations.",
-            "measured": "; ".join(parts) + ".", "verdict": _count_verdict(outcomes, len(outcomes), with_ci=False)}
+            "measured": "; ".join(parts) + ".", "verdict": _count_verdict(outcomes, len(outcomes))}
 
 
 CLAIMS: tuple[Callable[[dict, dict], dict], ...] = (claim_vertical_jams, claim_iql_beats_bc, claim_faster_gentler,
@@ -390,7 +421,7 @@ CLAIMS: tuple[Callable[[dict, dict], dict], ...] = (claim_vertical_jams, claim_i
 
 def evaluate_claims(results: dict, stats: dict) -> list[dict]:
     """The paper's six claims, each {"id", "claim", "paper", "measured", "verdict"}; verdict one of
-    "holds (CI clear)", "holds on means", "holds" (no interval applies), "does not hold", "not measured"."""
+    VERDICTS: "holds", "does not hold", "inconclusive", "not measured"."""
     return [claim(results, stats) for claim in CLAIMS]
 
 
@@ -472,9 +503,9 @@ def _wall_rows(results: dict) -> list[tuple[str, str]]:
 
 
 def _claim_counts(claims: list[dict]) -> str:
-    held = sum(c["verdict"].startswith("holds") for c in claims)
-    return (f"{held} of {len(claims)} claims hold, {sum(c['verdict'] == FAILS for c in claims)} do not, "
-            f"{sum(c['verdict'] == NOT_MEASURED for c in claims)} not measured.")
+    n = {v: sum(c["verdict"] == v for c in claims) for v in VERDICTS}
+    return (f"{n[HOLDS]} of {len(claims)} claims hold, {n[FAILS]} do not, {n[INCONCLUSIVE]} inconclusive (the data "
+            f"cannot decide), {n[NOT_MEASURED]} not measured.")
 
 
 def _md_escape(s: str) -> str:
@@ -518,7 +549,7 @@ padding:0.6em;overflow-x:auto;font-size:12px}figure{margin:1.2em 0}figcaption{fo
 
 
 def _verdict_class(v: str) -> str:
-    return "v-holds" if v.startswith("holds") else "v-fails" if v == FAILS else "v-none"
+    return "v-holds" if v == HOLDS else "v-fails" if v == FAILS else "v-none"
 
 
 def render_html(results: dict, tables: list, claims: list[dict], figures: dict[str, Path], skipped: dict) -> str:

@@ -21,11 +21,16 @@ Choices (duration and force are each chosen so that jamming can never make a met
   train_seed null) it resamples trials only and says so in `return_ci_method`.
 - IQM: the interquartile mean (mean of the middle 50% of sorted values, 25% cut from each
   end as scipy.stats.trim_mean(x, 0.25) and rliable compute it).
-- paired difference of two methods' returns: every method runs on the same evaluation
-  seeds, so on each seed both ran the per-seed means (over training seeds) are
-  subtracted, and the interval is a bootstrap over those evaluation seeds. The bed and
-  the first contact point move a return more than methods differ, and pairing removes
-  that: the difference's interval is much narrower than the two cells' intervals.
+- paired difference of two methods (return, duration or contact force): every method runs
+  on the same evaluation seeds (the same bed and first contact), so on each seed both ran
+  the per-seed means (over training seeds) are subtracted, and the interval is a
+  bootstrap over those evaluation seeds. The bed and the first contact point move a
+  return more than methods differ, and pairing removes that: the difference's interval is
+  much narrower than the two cells' intervals. Verdicts use the IQM of the per-seed
+  differences and its bootstrap interval: one jammed trial (a return thousands below the
+  rest) cannot swing it, where it moves a mean of 10 by hundreds.
+- the cell's IQM interval: the same stratified bootstrap, the statistic being the IQM of
+  the pooled resampled trials (rliable's recommended aggregate and interval).
 - jamming-free rate at a force limit F: the fraction of trials that did not jam and whose
   maximum contact force stayed at or below F (the paper's "maximum contact force
   allowed"); non-decreasing in F, reaching 1 - jam rate.
@@ -42,6 +47,7 @@ global RNG (np.random.choice in update_indices), so random_state does not fix th
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from statistics import NormalDist
 
 import numpy as np
 
@@ -57,6 +63,48 @@ def iqm(values: Sequence[float]) -> float:
         return float("nan")
     cut = int(0.25 * x.size)
     return float(x[cut:x.size - cut].mean())
+
+
+def wilson_ci(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Wilson score interval of a rate of k in n: unlike a bootstrap it stays open at 0 or n
+    of n; (nan, nan) for n = 0."""
+    if n == 0:
+        return float("nan"), float("nan")
+    p, z = k / n, NormalDist().inv_cdf(0.5 + confidence / 2)
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
+def _iqm_rows(x: np.ndarray) -> np.ndarray:
+    """The IQM of each row of a (resamples, n) array."""
+    n = x.shape[1]
+    cut = int(0.25 * n)
+    return np.sort(x, axis=1)[:, cut:n - cut].mean(axis=1)
+
+
+def iqm_ci(values: Sequence[float], groups: Sequence | None = None, *, n_boot: int = N_BOOT,
+           confidence: float = CONFIDENCE, seed: int = BOOT_SEED) -> tuple[float, float]:
+    """Percentile bootstrap interval of the IQM, stratified like `bootstrap_ci` (training seeds,
+    then values within each drawn seed); (nan, nan) with fewer than 2 values."""
+    x = np.asarray(values, dtype=float)
+    if x.size < 2:
+        return float("nan"), float("nan")
+    labels = [None] * x.size if groups is None else list(groups)
+    order = list(dict.fromkeys(labels))
+    rng = np.random.default_rng(seed)
+    if len(order) < 2:
+        stats = _iqm_rows(x[rng.integers(0, x.size, (n_boot, x.size))])
+    else:
+        members = [x[[i for i, g in enumerate(labels) if g == label]] for label in order]
+        stats = np.empty(n_boot)
+        for k in range(n_boot):  # unequal seed sizes: one resample at a time
+            drawn = rng.integers(0, len(members), len(members))
+            stats[k] = iqm(np.concatenate([members[j][rng.integers(0, members[j].size, members[j].size)]
+                                           for j in drawn]))
+    alpha = 100.0 * (1.0 - confidence) / 2.0
+    low, high = np.percentile(stats, [alpha, 100.0 - alpha])
+    return float(low), float(high)
 
 
 def bootstrap_ci(values: Sequence[float], groups: Sequence | None = None, *, n_boot: int = N_BOOT,
@@ -102,25 +150,30 @@ def bootstrap_ci(values: Sequence[float], groups: Sequence | None = None, *, n_b
     return float(low), float(high), method
 
 
-def paired_difference(a: Sequence[dict], b: Sequence[dict], *, n_boot: int = N_BOOT, seed: int = BOOT_SEED
-                      ) -> dict | None:
-    """Return of trials `a` minus trials `b`, paired by evaluation seed (module docstring).
+def paired_difference(a: Sequence[dict], b: Sequence[dict], *, key: str = "return", skip_jammed: bool = False,
+                      n_boot: int = N_BOOT, seed: int = BOOT_SEED) -> dict | None:
+    """`key` of trials `a` minus trials `b`, paired by evaluation seed (module docstring).
 
-    Keys: seeds (the evaluation seeds both ran), diff (per seed: a's mean return over its
-    trials on that seed minus b's), mean, median, ci_low, ci_high (nan below 2 seeds),
-    a_better (seeds where the difference is > 0). None when no seed is shared.
+    Keys: seeds (the evaluation seeds both ran), diff (per seed: a's mean over its trials on
+    that seed minus b's), mean, median, ci_low, ci_high (the mean's interval), iqm,
+    iqm_ci_low, iqm_ci_high (nan below 2 seeds), a_better (seeds where the difference is
+    > 0). `skip_jammed` leaves jammed trials out first (a duration ends at the halt).
+    None when no seed is shared.
     """
     per_seed: tuple[dict, dict] = ({}, {})
     for trials, acc in zip((a, b), per_seed, strict=True):
         for tr in trials:
-            acc.setdefault(tr["seed"], []).append(tr["return"])
+            if not (skip_jammed and tr["jammed"]):
+                acc.setdefault(tr["seed"], []).append(tr[key])
     seeds = sorted(set(per_seed[0]) & set(per_seed[1]))
     if not seeds:
         return None
     d = np.array([np.mean(per_seed[0][s]) - np.mean(per_seed[1][s]) for s in seeds])
     low, high, _ = bootstrap_ci(d, n_boot=n_boot, seed=seed)
+    iqm_low, iqm_high = iqm_ci(d, n_boot=n_boot, seed=seed)
     return {"seeds": seeds, "diff": d.tolist(), "mean": float(d.mean()), "median": float(np.median(d)),
-            "ci_low": low, "ci_high": high, "a_better": int((d > 0).sum())}
+            "ci_low": low, "ci_high": high, "iqm": iqm(d), "iqm_ci_low": iqm_low, "iqm_ci_high": iqm_high,
+            "a_better": int((d > 0).sum())}
 
 
 def jamming_free_rate(trials: Sequence[dict], thresholds: Sequence[float]) -> np.ndarray:
@@ -157,8 +210,8 @@ def _ci(values: np.ndarray, groups: list, n_boot: int, seed: int) -> tuple[float
 def cell_stats(trials: Sequence[dict], *, n_boot: int = N_BOOT, seed: int = BOOT_SEED) -> dict:
     """Everything a table cell, a figure or a claim needs from one cell's trials (see the module docstring).
 
-    Keys: n, n_train_seeds, return_mean, return_std, return_iqm, return_ci_low,
-    return_ci_high, return_ci_method, success_rate, jam_rate, n_jammed, duration_n,
+    Keys: n, n_train_seeds, return_mean, return_std, return_iqm, return_iqm_ci_low,
+    return_iqm_ci_high, return_ci_low, return_ci_high, return_ci_method, success_rate, jam_rate, n_jammed, duration_n,
     duration_mean_s, duration_std_s, duration_ci_low_s, duration_ci_high_s,
     contact_force_mean_N, contact_force_std_N, contact_force_ci_low_N,
     contact_force_ci_high_N, max_contact_forces_N (every trial's, in trial order),
@@ -175,6 +228,8 @@ def cell_stats(trials: Sequence[dict], *, n_boot: int = N_BOOT, seed: int = BOOT
     out: dict = {"n": n, "n_train_seeds": len({s for s in seeds if s is not None})}
     out["return_mean"], out["return_std"] = _mean_std(ret)
     out["return_iqm"] = iqm(ret) if n else None
+    low, high = iqm_ci(ret, seeds, n_boot=n_boot, seed=seed)
+    out["return_iqm_ci_low"], out["return_iqm_ci_high"] = (None, None) if np.isnan(low) else (low, high)
     out["return_ci_low"], out["return_ci_high"], out["return_ci_method"] = _ci(ret, seeds, n_boot, seed)
     out["success_rate"] = float(np.mean([bool(t["success"]) for t in trials])) if n else None
     out["jam_rate"] = float(jammed.mean()) if n else None

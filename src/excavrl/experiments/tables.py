@@ -6,6 +6,8 @@ held-out ones), one column per method, and in each block one row per quantity:
     return       mean +- std over trials (the paper's cell); "†" where most trials jammed
                  (the paper writes "Jamming" there)
     return 95% CI  the bootstrap interval of the mean (stats.bootstrap_ci)
+    return IQM [95% CI]  the interquartile mean and its stratified bootstrap interval: what
+                 the verdicts' aggregate is, one outlier (a jam) cannot swing it
     paper        the paper's real-robot value for the same cell, "–" where it has none
     duration (s) mean +- std over the non-jammed trials; "(n=k)" when some jammed
     contact force (N)  mean +- std over all trials of each trial's mean contact force
@@ -68,6 +70,7 @@ PAPER_NOTE = ("Paper: the real-robot values of the paper's Table 2/3. Its Table 
 MOSTLY_JAMMED = 0.5  # a return gets "†" when at least this fraction of its trials jammed
 
 CSV_FIELDS = ("table", "terrain", "method", "n", "n_train_seeds", "return_mean", "return_std", "return_iqm",
+              "return_iqm_ci_low", "return_iqm_ci_high",
               "return_ci_low", "return_ci_high", "return_ci_method", "success_rate", "jam_rate", "n_jammed",
               "duration_n", "duration_mean_s", "duration_std_s", "contact_force_mean_N", "contact_force_std_N",
               "max_contact_force_max_N", "paper_return_mean", "paper_return_std")
@@ -136,25 +139,28 @@ def _cells(s: dict | None, method: str, terrain: str) -> list[str]:
     """The display strings of one method's column in one terrain block (rows as in the module docstring)."""
     paper = _paper(method, terrain)
     if s is None or s["n"] == 0:
-        return ["–", "–", paper, "–", "–", "–", "–"]
+        return ["–", "–", "–", paper, "–", "–", "–", "–"]
     ret = _pm(s["return_mean"], s["return_std"], 2) + (" †" if s["jam_rate"] >= MOSTLY_JAMMED else "")
     if s["return_ci_low"] is None:
         ci = "–"
     else:
         ci = f"[{s['return_ci_low']:.2f}, {s['return_ci_high']:.2f}]"
         ci += " ¹" if s["return_ci_method"].startswith("bootstrap over trials only") else ""
+    iqm = "–" if s["return_iqm"] is None else f"{s['return_iqm']:.2f}"
+    if s.get("return_iqm_ci_low") is not None:
+        iqm += f" [{s['return_iqm_ci_low']:.2f}, {s['return_iqm_ci_high']:.2f}]"
     if s["duration_n"] == 0:
         dur = "– (all jammed)"
     else:
         dur = _pm(s["duration_mean_s"], s["duration_std_s"], 2) + (f" (n={s['duration_n']})"
                                                                    if s["duration_n"] < s["n"] else "")
     n_success = round(s["success_rate"] * s["n"])
-    return [ret, ci, paper, dur, _pm(s["contact_force_mean_N"], s["contact_force_std_N"], 1),
+    return [ret, ci, iqm, paper, dur, _pm(s["contact_force_mean_N"], s["contact_force_std_N"], 1),
             f"{n_success}/{s['n']}", f"{s['n_jammed']}/{s['n']}"]
 
 
-ROW_NAMES = ("return (mean ± std)", "return 95% CI", "paper (real robot)", "duration (s)", "contact force (N)",
-             "success", "jammed")
+ROW_NAMES = ("return (mean ± std)", "return 95% CI", "return IQM [95% CI]", "paper (real robot)", "duration (s)",
+             "contact force (N)", "success", "jammed")
 
 
 def _record(table: str, terrain: str, method: str, s: dict) -> dict:
