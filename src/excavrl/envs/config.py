@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import asdict, dataclass, field
 
@@ -10,6 +9,7 @@ import numpy as np
 
 from ..control.reflex import ReflexConfig
 from ..control.wrench import WrenchSensorConfig
+from ..runtime.files import short_hash
 from ..scene.bucket import ImpedanceGains
 from ..scene.config import SceneConfig
 from ..terrains import get_terrain
@@ -147,4 +147,4 @@ def physics_payload(terrain: str, config: PenetrationConfig | None = None) -> di
 def physics_key(terrain: str, config: PenetrationConfig | None = None) -> str:
     """A short hash of `physics_payload`: recorded with every episode and check-sim row."""
     payload = json.dumps(physics_payload(terrain, config), sort_keys=True)
-    return hashlib.sha256(payload.encode()).hexdigest()[:16]
+    return short_hash(payload)

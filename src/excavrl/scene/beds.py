@@ -18,7 +18,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass
@@ -29,6 +28,7 @@ import numpy as np
 import platformdirs
 from filelock import FileLock
 
+from ..runtime.files import atomic_open
 from ..terrains.particles import ParticleShapes, sample_shapes
 from ..terrains.spec import TerrainSpec
 from .bucket import ImpedanceGains
@@ -149,16 +149,8 @@ def save_strip(strip: Strip, path: Path, spec: TerrainSpec, cfg: SceneConfig) ->
             "fill_height_m": strip.fill_height_m, "shape": strip.shapes.shape,
             "settle_cpu_s": strip.settle_cpu_s,
             "mujoco": mujoco.__version__, "checksum": _checksum(arrays)}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path) as f:
+        np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
 
 
 class BedCacheError(RuntimeError):

@@ -8,10 +8,11 @@ comment; the values and their sources are documented in `docs/physics.md`.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import asdict, dataclass
 from typing import Literal
+
+from ..runtime.files import short_hash
 
 ModelKind = Literal["particles", "rft"]
 ShapeKind = Literal["capsule", "box", "hull"]
@@ -23,6 +24,7 @@ _ADDED_LATER = {"rolling_friction_m": 0.0, "rotational_inertia_scale": 1.0}
 # Fields that act only during an episode, never while a bed settles (inertia does not
 # move a static equilibrium): left out of the bed cache key.
 EPISODE_ONLY_FIELDS = ("rotational_inertia_scale",)
+
 
 
 def _check_range(name: str, value: tuple[float, float], low: float, high: float) -> None:
@@ -147,4 +149,4 @@ class TerrainSpec:
         skip = ("description", "sources") + (() if episode_fields else EPISODE_ONLY_FIELDS)
         payload = {k: v for k, v in self.to_dict().items() if k not in skip
                    and not (k in _ADDED_LATER and v == _ADDED_LATER[k])}
-        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+        return short_hash(json.dumps(payload, sort_keys=True))
