@@ -250,6 +250,24 @@ def test_claim_thresholds_at_the_boundary():
     assert "improved on 3 of 5" in claims[4]["measured"]
 
 
+def test_every_claim_says_what_its_verdict_rests_on(tmp_path):
+    claims = _claims(make_results())
+    assert all(len(c["rests_on"]) > 40 for c in claims.values())
+    assert "100 N halt" in claims[1]["rests_on"] and "F_lim_z" in claims[3]["rests_on"]
+
+
+def test_claim_5s_success_bar_follows_the_demonstrators():
+    # The demonstrators reach 10/20 on wood blocks: a general policy at 12/20 serves it (bar 0.5, Wilson
+    # [0.39, 0.78] spans the bar: undecided), at 20/20 it does; with a fixed 0.8 12/20 would fail.
+    over = {("wood_blocks", d): {"jam": 0.5} for d in ("demos_scripted", "demos_teleop")}
+    over[("wood_blocks", "general")] = {"jam": 0.0}
+    results = make_results(over)
+    for i, tr in enumerate(results["cells"]["wood_blocks"]["general"]["trials"]):
+        tr["success"] = i >= 8  # 12 of 20, no jam
+    claim = _claims(results)[5]
+    assert "bar 0.50" in claim["measured"] and claim["verdict"] == INCONCLUSIVE, claim["measured"]
+
+
 def test_close_means_are_inconclusive():
     # IQL 1 point above BC with std 10: the means are ordered, the paired interval spans 0.
     claims = _claims(make_results({(None, "bc"): {"ret": -31.0, "ret_sd": 10.0},
