@@ -40,7 +40,8 @@ DEMOS = ("demos_scripted", "demos_teleop")
 POLICIES = ("iql", "iql_finetuned", "general", "general_finetuned")  # learned RL policies
 BAR_METHODS = (*DEMOS, *POLICIES)
 CURVE_METHODS = ("vertical_downward", *DEMOS, "bc", *POLICIES)
-FILMSTRIP_METHODS = ("vertical_downward", "iql")
+FILMSTRIP_METHODS = ("vertical_downward", "iql")  # columns: the plunge, then the row's learned policy
+LEARNED_FILMSTRIP = ("iql", "iql_finetuned", "general_finetuned", "general")  # the first a terrain has
 DPI = 110
 
 
@@ -85,19 +86,22 @@ def duration_force(results: dict, stats: dict, path: str | Path) -> Path:
     axes = fig.subplots(2, 1, sharex=True)
     width = 0.8 / len(methods)
     x = np.arange(len(terrains))
-    quantities = (("duration_mean_s", "duration_std_s", "penetration duration (s)"),
-                  ("contact_force_mean_N", "contact_force_std_N", "mean contact force (N)"))
-    for ax, (key, err, label) in zip(axes, quantities, strict=True):
+    quantities = (("duration_mean_s", "duration_ci_low_s", "duration_ci_high_s", "penetration duration (s)"),
+                  ("contact_force_mean_N", "contact_force_ci_low_N", "contact_force_ci_high_N",
+                   "mean contact force (N)"))
+    for ax, (key, lo, hi, label) in zip(axes, quantities, strict=True):
         for j, m in enumerate(methods):
             cells = [stats.get(t, {}).get(m) for t in terrains]
-            mean = [np.nan if c is None or c[key] is None else c[key] for c in cells]
-            std = [0.0 if c is None or c[err] is None else c[err] for c in cells]
-            ax.bar(x - 0.4 + width * (j + 0.5), mean, width, yerr=std, capsize=2, color=method_colour(m),
+            mean = np.array([np.nan if c is None or c[key] is None else c[key] for c in cells])
+            low = np.array([np.nan if c is None or c[lo] is None else c[lo] for c in cells])
+            high = np.array([np.nan if c is None or c[hi] is None else c[hi] for c in cells])
+            err = np.nan_to_num(np.vstack([mean - low, high - mean]), nan=0.0).clip(min=0.0)
+            ax.bar(x - 0.4 + width * (j + 0.5), mean, width, yerr=err, capsize=2, color=method_colour(m),
                    label=method_label(m), error_kw={"elinewidth": 0.8})
         ax.set_ylabel(label)
         ax.grid(axis="y", alpha=0.3)
-    axes[0].set_title("Demonstrations vs RL policies\n(bars: mean; whiskers: ± std over trials; "
-                      "duration over non-jammed trials)", fontsize=9)
+    axes[0].set_title("Demonstrations vs RL policies\n(bars: mean; whiskers: 95% bootstrap interval of the "
+                      "mean, as the claims use; duration over non-jammed trials)", fontsize=9)
     axes[1].set_xticks(x, [terrain_label(t) for t in terrains])
     axes[0].legend(fontsize="small", ncols=min(3, len(methods)))
     return _save(fig, path)
@@ -111,6 +115,21 @@ def _log_force_axis(ax) -> None:
     ax.xaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
     ax.xaxis.set_major_formatter(ScalarFormatter())
     ax.xaxis.set_minor_formatter(NullFormatter())
+
+
+BAND_RESAMPLES = 500  # bootstrap resamples of a jamming-free-rate curve's band
+BAND_SEED = 0  # fixed: the same results.json draws the same bands
+
+
+def _jamming_free_band(trials: list[dict], grid: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+    """Pointwise 95% percentile-bootstrap band of the jamming-free-rate curve over trials."""
+    # A jammed trial never counts: give it an infinite force, then a curve is a sorted search.
+    f = np.array([np.inf if t["jammed"] else t["max_contact_force_N"] for t in trials], dtype=float)
+    curves = np.empty((BAND_RESAMPLES, grid.size))
+    for k in range(BAND_RESAMPLES):
+        drawn = np.sort(f[rng.integers(0, f.size, f.size)])
+        curves[k] = np.searchsorted(drawn, grid, side="right") / f.size
+    return np.percentile(curves, 2.5, axis=0), np.percentile(curves, 97.5, axis=0)
 
 
 def jamming_free(results: dict, stats: dict, path: str | Path) -> Path:
@@ -132,9 +151,12 @@ def jamming_free(results: dict, stats: dict, path: str | Path) -> Path:
     fig = _figure(4.6 + 3.0 * cols, max(4.2, 2.6 * rows))
     gs = fig.add_gridspec(rows, cols + 2)
     big = fig.add_subplot(gs[:, :2])
+    rng = np.random.default_rng(BAND_SEED)
     for m in methods:
         trials = pooled_trials(cells, training, m)
         if trials:
+            low, high = _jamming_free_band(trials, grid, rng)
+            big.fill_between(grid, low, high, step="post", color=method_colour(m), alpha=0.15, lw=0)
             big.step(grid, jamming_free_rate(trials, grid), where="post", color=method_colour(m), lw=1.8,
                      label=f"{method_label(m)} (n={len(trials)})")
     big.set_title("Pooled over the training terrains", fontsize=10)
@@ -161,8 +183,8 @@ def jamming_free(results: dict, stats: dict, path: str | Path) -> Path:
             ax.set_xlabel("max force allowed (N)", fontsize=8)
         if i % cols == 0:
             ax.set_ylabel("jamming-free rate", fontsize=8)
-    fig.suptitle("Jamming-free rate: fraction of trials not jammed whose max contact force stayed ≤ the limit",
-                 fontsize=10)
+    fig.suptitle("Jamming-free rate: fraction of trials not jammed whose max contact force stayed ≤ the limit "
+                 f"(bands: 95% bootstrap over trials, {BAND_RESAMPLES} resamples)", fontsize=10)
     return _save(fig, path)
 
 
@@ -198,8 +220,20 @@ def smooth(y: np.ndarray, window: int) -> np.ndarray:
 SMOOTH_FRACTION = 0.04  # the moving-average window, as a fraction of a run's logged points
 
 
+def _curve_group(name: str) -> tuple[str, str]:
+    """(kind, terrain) of a training-curve name "stage/method/terrain/seedK" ("policies/iql/sand/seed0"
+    -> ("iql", "sand")); names of another shape are their own kind, on no terrain."""
+    parts = name.split("/")
+    if len(parts) >= 3 and parts[-1].startswith("seed"):
+        return parts[-3], parts[-2]
+    return name, ""
+
+
 def training_curves(results: dict, out_dir: str | Path, path: str | Path, notes: list[str] | None = None) -> Path:
-    """One panel per loss column across all runs' CSVs; a faint raw line and a smoothed line per run."""
+    """Small multiples: one row per (method, loss), one column per terrain; in each panel every
+    training seed's smoothed curve as a thin line (its raw values fainter)."""
+    from matplotlib.ticker import NullFormatter
+
     curves: dict[str, dict[str, np.ndarray]] = {}
     for name, rel in results["training_curves"].items():
         try:
@@ -210,43 +244,58 @@ def training_curves(results: dict, out_dir: str | Path, path: str | Path, notes:
     if not curves:
         raise FigureSkipped("no readable training-curve CSV" + ("" if results["training_curves"]
                                                                  else " (results['training_curves'] is empty)"))
-    losses = list(dict.fromkeys(k for c in curves.values() for k in c if k != "step"))
-    if not losses:
+    rows: dict[tuple[str, str], None] = {}
+    columns: dict[str, None] = {}
+    for name, c in curves.items():
+        kind, terrain = _curve_group(name)
+        columns.setdefault(terrain)
+        for loss in c:
+            if loss != "step":
+                rows.setdefault((kind, loss))
+    if not rows:
         raise FigureSkipped("the training-curve CSVs have no column besides 'step'")
-    cols = min(3, len(losses))
-    rows = math.ceil(len(losses) / cols)
-    fig = _figure(4.4 * cols + 2.2, 3.2 * rows)
-    axes = fig.subplots(rows, cols, squeeze=False)
-    palette = [f"C{i}" for i in range(10)] + list(_FALLBACK)
-    for ax, loss in zip(axes.flat, losses, strict=False):
-        lo, hi = np.inf, -np.inf
-        for i, (run, c) in enumerate(curves.items()):
-            if loss not in c:
+    order = {t: i for i, t in enumerate(_terrains(results))}
+    cols = sorted(columns, key=lambda t: order.get(t, len(order)))
+    fig = _figure(2.3 * len(cols) + 1.0, 1.7 * len(rows) + 0.8)
+    axes = fig.subplots(len(rows), len(cols), squeeze=False)
+    titled: set[str] = set()  # columns whose topmost drawn panel carries the terrain's name
+    for i, (kind, loss) in enumerate(rows):
+        colour = method_colour(kind) if kind in METHOD_COLOURS else "C0"
+        labelled = False  # the row's leftmost drawn panel carries the method and loss
+        for j, terrain in enumerate(cols):
+            ax = axes[i, j]
+            runs = [c for name, c in curves.items() if _curve_group(name) == (kind, terrain) and loss in c]
+            if not runs:
+                ax.axis("off")
                 continue
-            colour = palette[i % len(palette)]
-            ax.plot(c["step"], c[loss], color=colour, lw=0.6, alpha=0.25)
-            ax.plot(c["step"], smooth(c[loss], int(SMOOTH_FRACTION * len(c[loss]))), color=colour, lw=1.4,
-                    label=run)
-            finite = c[loss][np.isfinite(c[loss])]
-            lo = min(lo, float(finite.min(initial=np.inf)))
-            hi = max(hi, float(finite.max(initial=-np.inf)))
-        log_y = lo > 0 and hi > 10 * lo  # positive losses over more than a decade
-        if log_y:
-            ax.set_yscale("log")
-        ax.set_title(loss, fontsize=9)
-        ax.set_xlabel("training step")
-        ax.set_ylabel(f"{loss} (log scale)" if log_y else loss)
-        ax.grid(alpha=0.3)
-    for ax in list(axes.flat)[len(losses):]:
-        ax.axis("off")
-    legend = {}
-    for ax in axes.flat:
-        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
-            legend.setdefault(label, handle)
-    fig.legend(legend.values(), legend.keys(), loc="outside right upper", fontsize="x-small")
-    fig.suptitle(f"Training curves (faint: as logged; solid: centred moving average over {SMOOTH_FRACTION:.0%} "
-                 "of each run's points)", fontsize=10)
+            values = []
+            for c in runs:
+                ax.plot(c["step"], c[loss], color=colour, lw=0.4, alpha=0.2)
+                ax.plot(c["step"], smooth(c[loss], int(SMOOTH_FRACTION * len(c[loss]))), color=colour, lw=0.9)
+                values.append(c[loss][np.isfinite(c[loss])])
+            finite = np.concatenate(values)
+            if finite.size and finite.min() > 0 and finite.max() > 10 * finite.min():
+                ax.set_yscale("log")
+                ax.yaxis.set_minor_formatter(NullFormatter())
+            ax.tick_params(labelsize=6, which="both")
+            ax.grid(alpha=0.3)
+            if terrain not in titled:
+                ax.set_title(terrain_label(terrain) if terrain else kind, fontsize=8)
+                titled.add(terrain)
+            if not labelled:
+                ax.set_ylabel(f"{method_label(kind) if kind in METHOD_COLOURS else kind}\n{loss}", fontsize=7)
+                labelled = True
+    fig.supxlabel("training step", fontsize=8)
+    fig.suptitle(f"Training curves: one thin line per training seed (faint: as logged; solid: centred moving "
+                 f"average over {SMOOTH_FRACTION:.0%} of its points); log scale where a loss spans a decade",
+                 fontsize=9)
     return _save(fig, path)
+
+
+def _percent(fraction: float) -> str:
+    """A variance share in percent with enough digits to tell 99.9 % from 100 % and 0.1 % from 0 %."""
+    pct = 100.0 * fraction
+    return f"{pct:.2f} %" if pct < 1.0 or pct > 99.0 else f"{pct:.1f} %"
 
 
 def pca_2d(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -281,8 +330,8 @@ def z_demo_projection(results: dict, path: str | Path) -> Path:
         probe += f", {products:.2f} from products of K = {k} (as the policy sees it)"
     ax.set_title(f"z_demo of {len(proj)} demonstration subsets, first two principal components\n"
                  f"terrain probe accuracy: {probe}", fontsize=9)
-    ax.set_xlabel(f"PC1 ({frac[0]:.0%} of variance, dimensionless)")
-    ax.set_ylabel(f"PC2 ({frac[1]:.0%} of variance, dimensionless)")
+    ax.set_xlabel(f"PC1 ({_percent(frac[0])} of variance, dimensionless)")
+    ax.set_ylabel(f"PC2 ({_percent(frac[1])} of variance, dimensionless)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
     return _save(fig, path)
@@ -295,8 +344,9 @@ def filmstrips(results: dict, out_dir: str | Path, path: str | Path, notes: list
     strips = results["filmstrips"]
     terrains = [t for t in _terrains(results) if t in strips] + [t for t in strips if t not in _terrains(results)]
     images: dict[tuple[str, str], np.ndarray | str] = {}
+    learned = {t: next((m for m in LEARNED_FILMSTRIP if m in strips[t]), "iql") for t in terrains}
     for t in terrains:
-        for m in FILMSTRIP_METHODS:
+        for m in ("vertical_downward", learned[t]):
             rel = strips[t].get(m)
             if rel is None:
                 images[t, m] = "not recorded"
@@ -314,7 +364,7 @@ def filmstrips(results: dict, out_dir: str | Path, path: str | Path, notes: list
     fig = _figure(10.0, len(terrains) * min(4.0, max(1.2, 5.0 * aspect)) + 0.6)
     axes = fig.subplots(len(terrains), len(FILMSTRIP_METHODS), squeeze=False)
     for i, t in enumerate(terrains):
-        for j, m in enumerate(FILMSTRIP_METHODS):
+        for j, m in enumerate(("vertical_downward", learned[t])):
             ax = axes[i, j]
             img = images[t, m]
             if isinstance(img, np.ndarray):
@@ -323,8 +373,7 @@ def filmstrips(results: dict, out_dir: str | Path, path: str | Path, notes: list
                 ax.text(0.5, 0.5, img, ha="center", va="center", fontsize=9, transform=ax.transAxes)
             ax.set_xticks([])
             ax.set_yticks([])
-            if i == 0:
-                ax.set_title(method_label(m), fontsize=10)
+            ax.set_title(method_label(m), fontsize=9)  # per panel: rows can show different policies
             if j == 0:
                 ax.set_ylabel(terrain_label(t), fontsize=10)
     fig.suptitle("Filmstrips: vertical downward vs the learned policy, per terrain", fontsize=10)

@@ -470,9 +470,10 @@ def evaluate_claims(results: dict, stats: dict) -> list[dict]:
 
 FIGURES = {  # file -> caption
     "duration_force.png": "Average penetration duration (non-jammed trials) and mean contact force per terrain, "
-                          "demonstrations vs RL policies; whiskers ± std over trials.",
-    "jamming_free_rate.png": "Jamming-free rate versus the maximum contact force allowed.",
-    "training_curves.png": "Training losses (smoothed) for every run.",
+                          "demonstrations vs RL policies; whiskers: 95% bootstrap interval of the mean.",
+    "jamming_free_rate.png": "Jamming-free rate versus the maximum contact force allowed, with 95% bootstrap "
+                             "bands over trials (pooled panel).",
+    "training_curves.png": "Training losses, one panel per method, loss and terrain; one line per training seed.",
     "z_demo.png": "z_demo of each demonstration subset, first two principal components, by terrain.",
     "filmstrips.png": "Vertical downward vs learned policy (IQL), one row per terrain.",
 }

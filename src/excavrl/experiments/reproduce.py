@@ -389,7 +389,7 @@ class Pipeline:
                         "z_demo": self._z_demo(terrain)}
                 tasks += [(terrain, "vertical_downward", {"kind": "baseline", "name": "vertical_downward"},
                            str(folder / f"{terrain}_vertical_downward.png"), seed),
-                          (terrain, "iql", spec, str(folder / f"{terrain}_iql.png"), seed)]
+                          (terrain, learned[0], spec, str(folder / f"{terrain}_{learned[0]}.png"), seed)]
             # One episode per worker at a time: rendering every frame is the slow part.
             done = run_tasks(_filmstrip_job, tasks, self.workers, "filmstrips", start_method="forkserver")
             errors = [err for _, _, err in done if err]
