@@ -30,6 +30,36 @@ def test_stage_runs_once_per_input_hash_and_clears_other_outputs(tmp_path):
     assert not (tmp_path / "demo" / "stale.txt").exists()  # never mixed with outputs of other inputs
 
 
+def test_a_stage_computed_by_other_code_runs_again_unless_kept(tmp_path, monkeypatch):
+    from excavrl.experiments import reproduce
+    from excavrl.experiments.report import code_summary
+
+    log, calls = [], []
+
+    def fn(folder):
+        calls.append(folder)
+        return {}
+
+    mine = {"source_hash": "aaaa", "commit": "c0ffee", "dirty": False}
+    monkeypatch.setattr(reproduce, "code_version", lambda: mine)
+    record = _pipe(tmp_path, log)._stage("demo", {"a": 1}, fn)
+    assert record["code"] == mine and len(calls) == 1
+    other = {"source_hash": "bbbb", "commit": "decade", "dirty": True}
+    monkeypatch.setattr(reproduce, "code_version", lambda: other)
+    _pipe(tmp_path, log)._stage("demo", {"a": 1}, fn)
+    assert len(calls) == 2  # other code: computed again
+    kept = Pipeline(PRESETS["tiny"], tmp_path, workers=1, log=log.append, reuse_other_code=True)
+    monkeypatch.setattr(reproduce, "code_version", lambda: mine)
+    kept._stage("demo", {"a": 1}, fn)
+    kept._stage("demo", {"a": 1}, fn)  # recorded without the code pin: the first runs, the second keeps it
+    assert len(calls) == 3 and "computed by other code" not in log[-1]
+    monkeypatch.setattr(reproduce, "code_version", lambda: other)
+    kept._stage("demo", {"a": 1}, fn)
+    assert len(calls) == 3 and "computed by other code (aaaa)" in log[-1]
+    two = code_summary({"versions": {}, "stage_code": {"data": mine, "demo": other}})
+    assert "2 code versions" in two and "decade with uncommitted changes" in two and "c0ffee" in two
+
+
 def test_a_stage_that_keeps_an_interrupted_runs_work_says_it_resumed(tmp_path):
     log = []
     pipe = _pipe(tmp_path, log)

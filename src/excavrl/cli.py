@@ -567,6 +567,10 @@ def reproduce(
     summarize: Annotated[bool, typer.Option(
         "--summarize", help="Run nothing: the cell statistics of the trials the run in --out has evaluated so far "
                             "(while it runs, or after it was cut short).")] = False,
+    reuse_other_code: Annotated[bool, typer.Option(
+        "--reuse-other-code", help="Keep the stages in --out that another code version computed (the report "
+                                   "lists every version behind its numbers) instead of computing them again.")]
+    = False,
 ) -> None:
     """Reproduce the paper in simulation: datasets, encoders, BC/IQL, fine-tuning, evaluation, report."""
     from .experiments.reproduce import Pipeline
@@ -588,7 +592,8 @@ def reproduce(
     _torch_threads()
     try:
         with _executor(executor, address):
-            pipe = Pipeline(cfg, Path(out), workers or default_workers(), log=console.print)
+            pipe = Pipeline(cfg, Path(out), workers or default_workers(), log=console.print,
+                            reuse_other_code=reuse_other_code)
             report = pipe.run()
     except OSError as exc:
         if exc.errno == errno.ENOSPC:

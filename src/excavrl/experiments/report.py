@@ -30,7 +30,9 @@ required, extra keys allowed and ignored):
       "wall_time_s": {stage: float},          # this run's time per stage
       "resumed_stages": [str, ...],           # optional: stages that kept an earlier run's finished work
       "skipped_stages": [str, ...],           # optional: stages an earlier run had done (wall_time_s is its)
-      "peak_rss_MB": float|null               # the run's processes (pipeline and workers) together, PSS, MB
+      "peak_rss_MB": float|null,              # the run's processes (pipeline and workers) together, PSS, MB
+      "stage_code": {stage: {"source_hash": str, "commit": str|null, "dirty": bool|null} | null}
+                                              # optional: the code version each stage was computed by
     }
 
 Numbers must be finite; forces and durations >= 0. Missing *inputs* (an empty
@@ -544,6 +546,27 @@ def _wall_rows(results: dict) -> list[tuple[str, str]]:
     return rows
 
 
+def code_summary(results: dict) -> str:
+    """Every distinct code version behind the report's numbers, with the stages each computed."""
+    stages = results.get("stage_code")
+    if not stages:
+        return f"Code: git commit {results['versions'].get('git_commit')} (stage versions not recorded)."
+    groups: dict[str, list[str]] = {}
+    names: dict[str, str] = {}
+    for stage, code in stages.items():
+        key = (code or {}).get("source_hash") or "unrecorded"
+        groups.setdefault(key, []).append(stage)
+        if code:
+            commit = (code.get("commit") or "no git")[:12]
+            names[key] = f"{commit}{' with uncommitted changes' if code.get('dirty') else ''} (source {key})"
+        else:
+            names[key] = "a version not recorded"
+    parts = [f"{names[k]}: {', '.join(v)}" for k, v in groups.items()]
+    head = "Code behind these numbers: " if len(groups) == 1 else \
+        f"**{len(groups)} code versions** computed these numbers (kept with --reuse-other-code): "
+    return head + "; ".join(parts) + "."
+
+
 def _claim_counts(claims: list[dict]) -> str:
     n = {v: sum(c["verdict"] == v for c in claims) for v in VERDICTS}
     return (f"{n[HOLDS]} of {len(claims)} claims hold, {n[FAILS]} do not, {n[INCONCLUSIVE]} inconclusive (the data "
@@ -560,7 +583,7 @@ def render_markdown(results: dict, tables: list, claims: list[dict], figures: di
     out = [f"# excavrl reproduction report: preset `{results['preset']}`", "",
            f"Git commit `{v.get('git_commit')}`; terrains: training {', '.join(results['terrains']['training'])}; "
            f"held out {', '.join(results['terrains']['held_out']) or 'none'}. How each number is computed: "
-           "docs/report.md.", "", "## The paper's claims", "", _claim_counts(claims), "",
+           "docs/report.md.", "", code_summary(results), "", "## The paper's claims", "", _claim_counts(claims), "",
            "| # | Claim | Paper | This run | Verdict | Rests on |", "|---|---|---|---|---|---|"]
     out += [f"| {c['id']} | {_md_escape(c['claim'])} | {_md_escape(c['paper'])} | {_md_escape(c['measured'])} | "
             f"**{c['verdict']}** | {_md_escape(c['rests_on'])} |" for c in claims]
@@ -604,6 +627,7 @@ def render_html(results: dict, tables: list, claims: list[dict], figures: dict[s
            f"<p>Git commit <code>{e(str(v.get('git_commit')))}</code>; training terrains "
            f"{e(', '.join(results['terrains']['training']))}; held out "
            f"{e(', '.join(results['terrains']['held_out']) or 'none')}.</p>",
+           f"<p>{e(code_summary(results).replace('**', ''))}</p>",
            "<h2>The paper's claims</h2>", f"<p>{e(_claim_counts(claims))}</p>",
            "<table><thead><tr><th>#</th><th>Claim</th><th>Paper</th><th>This run</th><th>Verdict</th>"
            "<th>Rests on</th></tr></thead><tbody>"]

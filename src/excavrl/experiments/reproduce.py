@@ -38,7 +38,7 @@ from ..data.episodes import DEMO_SOURCES
 from ..runtime.executor import current_executor, record_tasks
 from ..runtime.files import short_hash, write_json_atomic
 from ..runtime.parallel import default_workers, run_tasks, torch_threads
-from ..runtime.provenance import CPUShare, TreeMemory, versions
+from ..runtime.provenance import CPUShare, TreeMemory, code_version, versions
 from ..terrains import get_terrain
 
 # The evaluation starts this many trials of every cell before the rest of any cell, so a
@@ -144,6 +144,9 @@ class Pipeline:
     hashes: dict = field(default_factory=dict)
     records: dict = field(default_factory=dict)  # per stage: its record (wall_s, cpu_share, resumed, peak_rss_MB)
     skipped: set = field(default_factory=set)  # stages already done by an earlier run (their record is its)
+    # False: a stage computed by another code version (runtime.provenance.code_version) is
+    # computed again. True: it is kept, and the report flags it.
+    reuse_other_code: bool = False
 
     def __post_init__(self) -> None:
         # Absolute: the jobs name their folders by path, and a Ray worker's working directory is not ours.
@@ -156,15 +159,20 @@ class Pipeline:
         The stage folder is cleared first when it holds outputs of other inputs
         (`folder_key`, default all of `key`): never a mix of two configs.
         """
-        h = _hash({"stage": name, **key})
-        fh = h if folder_key is None else _hash({"stage": name, **folder_key})
+        code = code_version()
+        # The code is an input too, unless the user keeps other code's results on purpose.
+        pinned = {} if self.reuse_other_code else {"code": code["source_hash"]}
+        h = _hash({"stage": name, **key, **pinned})
+        fh = h if folder_key is None else _hash({"stage": name, **folder_key, **pinned})
         self.hashes[name] = h
         marker = self.out / "stages" / f"{name}.json"
         folder = self.out / name
         if marker.exists():
             record = json.loads(marker.read_text())
             if record.get("hash") == h:
-                self.log(f"stage {name}: up to date (inputs {h}), skipped")
+                theirs = (record.get("code") or {}).get("source_hash")
+                other = "" if theirs == code["source_hash"] else f", computed by other code ({theirs or 'unrecorded'})"
+                self.log(f"stage {name}: up to date (inputs {h}{other}), skipped")
                 self.records[name] = record
                 self.skipped.add(name)
                 return record
@@ -187,7 +195,7 @@ class Pipeline:
         # Each map's tasks with their wall and CPU seconds: what the cost model (experiments.plan) reads.
         record = {"hash": h, "wall_s": time.perf_counter() - t0, "cpu_share": share.result(), "resumed": resumed,
                   "peak_rss_MB": peak_mb, "executor": current_executor().name, "workers": self.workers,
-                  "maps": [m.to_dict() for m in maps], "outputs": outputs}
+                  "maps": [m.to_dict() for m in maps], "code": code, "outputs": outputs}
         self.records[name] = record
         write_json_atomic(marker, record)
         return record
@@ -430,6 +438,8 @@ class Pipeline:
             "peak_rss_MB": None if any(r.get("peak_rss_MB") is None for r in self.records.values())
             else max((r["peak_rss_MB"] for r in self.records.values()), default=None),
             "stage_hashes": dict(self.hashes),
+            # The code version each stage's numbers came from (None: recorded before versions were kept).
+            "stage_code": {n: r.get("code") for n, r in self.records.items()},
         }
         write_json_atomic(self.out / "results.json", results)
         return write_report(self.out, progress=lambda m: self.log(f"  report: {m}"))

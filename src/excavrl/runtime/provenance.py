@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import platform
 import subprocess
@@ -10,7 +11,7 @@ from importlib import metadata
 from pathlib import Path
 
 # Re-exported for the modules that still import them from here (experiments/check_sim.py, bench_*.py).
-from .files import write_atomic, write_json_atomic  # noqa: F401
+from .files import short_hash, write_atomic, write_json_atomic  # noqa: F401
 
 
 def versions() -> dict:
@@ -29,6 +30,26 @@ def versions() -> dict:
             cwd=Path(__file__).resolve().parent).stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         out["git_commit"] = None
+    return out
+
+
+@functools.cache
+def code_version() -> dict:
+    """The code this process runs: `source_hash` of every .py file of the package (what decides
+    whether a result is still this code's, with or without git), and, from git when the package
+    lies in a work tree, the `commit` and whether the tree differs from it (`dirty`)."""
+    root = Path(__file__).resolve().parent.parent  # the excavrl package
+    files = sorted(root.rglob("*.py"))
+    source = short_hash(*(part for f in files for part in (str(f.relative_to(root)), f.read_bytes())))
+    out: dict = {"source_hash": source, "commit": None, "dirty": None}
+    try:
+        run = functools.partial(subprocess.run, capture_output=True, text=True, timeout=5, cwd=root)
+        commit = run(["git", "rev-parse", "HEAD"]).stdout.strip()
+        if commit:
+            out["commit"] = commit
+            out["dirty"] = bool(run(["git", "status", "--porcelain", "--", str(root)]).stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        pass
     return out
 
 
