@@ -43,8 +43,8 @@ from excavrl.experiments.tables import table2
 
 TRAINING = ["sand", "pea_pebbles", "marble_chips", "red_mulch", "wood_blocks"]
 HELD_OUT = ["fragmented_rocks"]
-METHODS = ["vertical_downward", "demos_scripted", "demos_teleop", "bc", "iql", "iql_finetuned", "general",
-           "general_finetuned"]
+METHODS = ["vertical_downward", "fixed_action", "demos_scripted", "demos_teleop", "bc", "iql", "iql_finetuned",
+           "general", "general_finetuned"]
 LEARNED = {"bc", "iql", "iql_finetuned", "general", "general_finetuned"}  # trained: 2 train seeds
 ON_HELD_OUT = {"vertical_downward", "general", "general_finetuned"}
 N_BOOT = 200  # enough for the tests, and quick
@@ -53,6 +53,7 @@ N_BOOT = 200  # enough for the tests, and quick
 # With these every claim holds: IQL beats BC by far, fine-tuning helps, policies are faster, gentler, jam-free.
 GOOD = {
     "vertical_downward": dict(ret=-300.0, ret_sd=20.0, jam=1.0, dur=2.0, force=120.0, fmax=300.0),
+    "fixed_action": dict(ret=-45.0, ret_sd=5.0, jam=0.0, dur=6.5, force=32.0, fmax=48.0),
     "demos_scripted": dict(ret=-60.0, ret_sd=10.0, jam=0.1, dur=8.0, force=40.0, fmax=60.0),
     "demos_teleop": dict(ret=-55.0, ret_sd=10.0, jam=0.1, dur=7.0, force=38.0, fmax=58.0),
     "bc": dict(ret=-50.0, ret_sd=3.0, jam=0.0, dur=6.0, force=35.0, fmax=50.0),
@@ -174,8 +175,8 @@ def test_report_writes_every_file_and_each_parses(tmp_path):
 
     with open(out / "table2.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    # Table 2 methods present: 6 on each training terrain, vertical_downward alone on fragmented_rocks.
-    assert len(rows) == 6 * len(TRAINING) + 1
+    # Table 2 methods present: 7 on each training terrain, vertical_downward alone on fragmented_rocks.
+    assert len(rows) == 7 * len(TRAINING) + 1
     iql_sand = next(r for r in rows if r["terrain"] == "sand" and r["method"] == "iql")
     assert float(iql_sand["return_mean"]) == pytest.approx(-30.0)
     assert float(iql_sand["paper_return_mean"]) == pytest.approx(-39.23)
@@ -186,7 +187,8 @@ def test_report_writes_every_file_and_each_parses(tmp_path):
                                                                                   "general_finetuned"}
 
     md2 = (out / "table2.md").read_text()
-    assert "| Terrain | Metric | Vertically downward | Demos: scripted | Demos: teleop | Behavioral cloning |" in md2
+    assert ("| Terrain | Metric | Vertically downward | Best fixed action | Demos: scripted | Demos: teleop | "
+            "Behavioral cloning |") in md2
     assert "return (mean ± std)" in md2 and "-30.00 ± 3.00" in md2
     assert "General policy π̄" in (out / "table3.md").read_text()
     report_md = (out / "report.md").read_text()
@@ -233,11 +235,13 @@ def test_all_claims_hold_on_good_data():
     (5, {("pea_pebbles", "general"): {"jam": 0.5}}),
     # 6: IQL's maximum forces are above the demonstrations'
     (6, {(None, "iql"): {"fmax": 80.0}}),
+    # 0: the best fixed action beats IQL on 2 of 5 terrains (4 needed)
+    (0, {(t, "fixed_action"): {"ret": -20.0} for t in ("sand", "wood_blocks")}),
 ])
 def test_a_claim_fails_when_the_data_contradict_it(claim, overrides):
     claims = _claims(make_results(overrides))
     assert claims[claim]["verdict"] == FAILS, claims[claim]["measured"]
-    others = {1, 2, 3, 4, 5, 6} - {claim} - ({6} if claim == 3 else set())  # IQL's force also moves claim 6
+    others = {0, 1, 2, 3, 4, 5, 6} - {claim} - ({6} if claim == 3 else set())  # IQL's force also moves claim 6
     assert all(claims[i]["verdict"].startswith("holds") for i in others), {i: claims[i]["verdict"] for i in others}
 
 
@@ -279,7 +283,7 @@ def test_too_few_trials_decide_nothing():
     # 3 trials a cell: every comparison has too few paired seeds, every rate too wide an interval.
     claims = _claims(make_results(n=3))
     assert 3 < MIN_PAIRED_SEEDS
-    for i in (1, 2, 3, 4, 5):
+    for i in (0, 1, 2, 3, 4, 5):
         assert claims[i]["verdict"] == INCONCLUSIVE, (i, claims[i]["measured"])
     # 10 plunges all jammed: 10/10 cannot rule out a jam rate under 0.8 (Wilson [0.72, 1]).
     assert _claims(make_results(n=10))[1]["verdict"] == INCONCLUSIVE
@@ -488,7 +492,7 @@ def test_missing_inputs_are_skipped_not_crashed(tmp_path):
     assert not (out / "figures" / "z_demo.png").exists(), "a stale figure from the previous run was left"
     assert (out / "figures" / "filmstrips.png").is_file()
     assert "z_demo.png: skipped" in (out / "report.md").read_text()
-    assert {c["id"] for c in report["claims"]} == {1, 2, 3, 4, 5, 6}
+    assert {c["id"] for c in report["claims"]} == {0, 1, 2, 3, 4, 5, 6}
 
     # Nothing but the cells: every optional figure skipped, tables and report still written.
     bare = make_results()

@@ -121,16 +121,18 @@ def test_tiny_pipeline_end_to_end_resumes_after_an_interruption(tmp_path):
     assert not (tmp_path / "results.json").exists()
     log2 = []
     report = _pipe(tmp_path, log2).run()
-    for stage in ("data", "encoders", "policies", "finetune"):
+    for stage in ("data", "fixed_action", "encoders", "policies", "finetune"):
         assert any(f"stage {stage}: up to date" in m for m in log2), stage
     assert any("stage evaluate: running" in m for m in log2)
     results = json.loads((tmp_path / "results.json").read_text())
-    assert results["skipped_stages"] == ["data", "encoders", "finetune", "policies"]
+    assert results["skipped_stages"] == ["data", "encoders", "finetune", "fixed_action", "policies"]
+    # The best fixed action runs on the training terrain only, searched on training beds.
+    assert "fixed_action" in results["cells"]["sand"] and "fixed_action" not in results["cells"]["wood_blocks"]
     assert set(results["cells"]) == {"sand", "wood_blocks"}
     assert results["cells"]["sand"]["iql"]["n"] == 1 and "general_finetuned" in results["cells"]["wood_blocks"]
     # Every method of a terrain, the demonstrators included, runs on the same evaluation seeds (paired).
     seeds = {m: [t["seed"] for t in cell["trials"]] for m, cell in results["cells"]["sand"].items()}
-    assert {"vertical_downward", "demos_scripted", "demos_teleop", "bc", "iql"} <= set(seeds)
+    assert {"vertical_downward", "fixed_action", "demos_scripted", "demos_teleop", "bc", "iql"} <= set(seeds)
     assert len({tuple(v) for v in seeds.values()}) == 1, seeds
     # No evaluation runs on a bed that made training data or fine-tuning episodes.
     from excavrl.data.store import staged_episodes

@@ -4,6 +4,7 @@ A *policy spec* names what to run, so worker processes can build it themselves:
     {"kind": "baseline", "name": "vertical_downward" | "scripted"}
     {"kind": "demonstrator", "name": "scripted" | "teleop"}  (the datasets' demonstrators)
     {"kind": "checkpoint", "path": <checkpoint dir>, "z_demo": [floats] | None, "weights": sha256}
+    {"kind": "fixed", "action": [8 floats in [-1, 1]]}  (one action held: experiments.fixed_action)
     (`checkpoint_spec` builds the last: the weights' hash keys logged trials to these weights)
 Trial i of a terrain always uses seed EVAL_SEED_BASE + i (the same bed and first
 contact point for every method): comparisons between methods are paired. Trials run on
@@ -58,14 +59,18 @@ def build_policy(spec: dict):
             from ..data.collect import make_source_policy
 
             _POLICIES[key] = make_source_policy(spec["name"])
+        elif spec["kind"] == "fixed":
+            from ..policies.baselines import FixedAction
+
+            _POLICIES[key] = FixedAction(spec["action"])
         elif spec["kind"] == "checkpoint":
             from ..learning import load_policy
 
             z = None if spec.get("z_demo") is None else np.asarray(spec["z_demo"], np.float32)
             _POLICIES[key] = load_policy(spec["path"], z_demo=z)
         else:
-            raise ValueError(f"Unknown policy spec kind {spec['kind']!r}: expected baseline, demonstrator "
-                             "or checkpoint.")
+            raise ValueError(f"Unknown policy spec kind {spec['kind']!r}: expected baseline, demonstrator, "
+                             "fixed or checkpoint.")
     return _POLICIES[key]
 
 

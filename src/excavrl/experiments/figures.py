@@ -28,7 +28,8 @@ from .stats import force_thresholds, jamming_free_rate, pooled_trials
 from .tables import method_label, terrain_label
 
 METHOD_COLOURS = {
-    "vertical_downward": "#7f7f7f", "demos_scripted": "#8c564b", "demos_teleop": "#9467bd", "bc": "#bcbd22",
+    "vertical_downward": "#7f7f7f", "fixed_action": "#393b79", "demos_scripted": "#8c564b",
+    "demos_teleop": "#9467bd", "bc": "#bcbd22",
     "iql": "#1f77b4", "iql_finetuned": "#17becf", "general": "#ff7f0e", "general_finetuned": "#d62728",
 }
 TERRAIN_COLOURS = {
@@ -39,7 +40,7 @@ _FALLBACK = ("#e377c2", "#98df8a", "#c5b0d5", "#ffbb78", "#aec7e8", "#f7b6d2")
 DEMOS = ("demos_scripted", "demos_teleop")
 POLICIES = ("iql", "iql_finetuned", "general", "general_finetuned")  # learned RL policies
 BAR_METHODS = (*DEMOS, *POLICIES)
-CURVE_METHODS = ("vertical_downward", *DEMOS, "bc", *POLICIES)
+CURVE_METHODS = ("vertical_downward", "fixed_action", *DEMOS, "bc", *POLICIES)
 FILMSTRIP_METHODS = ("vertical_downward", "iql")  # columns: the plunge, then the row's learned policy
 LEARNED_FILMSTRIP = ("iql", "iql_finetuned", "general_finetuned", "general")  # the first a terrain has
 DPI = 110

@@ -31,7 +31,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-STAGE_ORDER = ("data", "encoders", "policies", "finetune", "evaluate", "filmstrips", "report")
+STAGE_ORDER = ("data", "fixed_action", "encoders", "policies", "finetune", "evaluate", "filmstrips", "report")
 DEFAULT_WORKERS = (1, 2, 8, 32, 128)
 
 

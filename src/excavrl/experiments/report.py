@@ -10,7 +10,7 @@ required, extra keys allowed and ignored):
       "versions": {...},                      # package versions, git commit (runtime.provenance.versions())
       "terrains": {"training": [str, ...],    # e.g. sand, pea_pebbles, marble_chips, red_mulch, wood_blocks
                    "held_out": [str, ...]},   # e.g. fragmented_rocks
-      "methods": [str, ...],                  # vertical_downward, demos_scripted, demos_teleop, bc, iql,
+      "methods": [str, ...],                  # vertical_downward, fixed_action, demos_scripted, demos_teleop, bc, iql,
                                               # iql_finetuned, general, general_finetuned
       "cells": {terrain: {method: {           # terrain in terrains, method in methods; a method may be
           "n": int,                           # absent for a terrain (bc on fragmented_rocks); n == len(trials)
@@ -294,6 +294,17 @@ def _compare_returns(results: dict, stats: dict, terrains: Sequence[str], a: str
     return outcomes, parts
 
 
+def claim_beats_fixed_action(results: dict, stats: dict) -> dict:
+    training = results["terrains"]["training"]
+    need = math.ceil(MOST * len(training))
+    outcomes, parts = _compare_returns(results, stats, training, "iql", "fixed_action")
+    return {"id": 0, "claim": f"The learned policies (IQL) beat the best fixed action (one action held for the "
+            f"whole episode, searched on training beds) on >= {need} of {len(training)} training terrains (return).",
+            "paper": "Not in the paper: the baseline that shows what the primitives earn without feedback.",
+            "measured": f"IQL above the best fixed action on {outcomes.count(WIN)} of {len(training)} (paired): "
+            + "; ".join(parts) + ".", "verdict": _count_verdict(outcomes, need)}
+
+
 def claim_vertical_jams(results: dict, stats: dict) -> dict:
     terrains = [*results["terrains"]["training"], *results["terrains"]["held_out"]]
     rigid = [t for t in RIGID_TERRAINS if t in terrains]
@@ -435,7 +446,8 @@ def claim_jamming_free(results: dict, stats: dict) -> dict:
             "measured": "; ".join(parts) + ".", "verdict": _count_verdict(outcomes, len(outcomes))}
 
 
-CLAIMS: tuple[Callable[[dict, dict], dict], ...] = (claim_vertical_jams, claim_iql_beats_bc, claim_faster_gentler,
+CLAIMS: tuple[Callable[[dict, dict], dict], ...] = (claim_beats_fixed_action, claim_vertical_jams, claim_iql_beats_bc,
+                                                     claim_faster_gentler,
                                                      claim_finetuning, claim_general, claim_jamming_free)
 
 
@@ -443,6 +455,10 @@ CLAIMS: tuple[Callable[[dict, dict], dict], ...] = (claim_vertical_jams, claim_i
 # calibrated and against what, what the primitives build in, which thresholds are the
 # project's and not the paper's (docs/report.md, 'What each verdict rests on').
 RESTS_ON = {
+    0: "The constant action was searched on training beds only (a grid over v_z, F_lim_z and a sweep or "
+       "rotation; its budget is in the fixed_action stage's record); sweep and rotate oscillate between "
+       "their limits on their own, so part of any policy's return is the primitives'. The 4-of-5 count is "
+       "the project's.",
     1: "The 100 N halt was set from the robot's reflex (30 N above Table 1's largest limit) before any "
        "plunge was measured; beds leave >= 1 median particle of dynamic material under the target "
        "(check-sim). The 0.8 jam-rate bar and the 4-of-5 count are the project's reading of the paper's "
@@ -463,7 +479,8 @@ RESTS_ON = {
 
 
 def evaluate_claims(results: dict, stats: dict) -> list[dict]:
-    """The paper's six claims, each {"id", "claim", "paper", "measured", "verdict", "rests_on"};
+    """The paper's six claims and claim 0 (the fixed-action baseline), each {"id", "claim", "paper",
+    "measured", "verdict", "rests_on"};
     verdict one of VERDICTS: "holds", "does not hold", "inconclusive", "not measured"."""
     return [{**c, "rests_on": RESTS_ON[c["id"]]} for c in (claim(results, stats) for claim in CLAIMS)]
 

@@ -44,8 +44,8 @@ from ..terrains import get_terrain
 # The evaluation starts this many trials of every cell before the rest of any cell, so a
 # run summarized while it evaluates (`summarize_evaluation`) has every cell measured.
 FIRST_TRIALS = 3
-METHODS = ("vertical_downward", "demos_scripted", "demos_teleop", "bc", "iql", "iql_finetuned", "general",
-           "general_finetuned")
+METHODS = ("vertical_downward", "fixed_action", "demos_scripted", "demos_teleop", "bc", "iql", "iql_finetuned",
+           "general", "general_finetuned")
 
 
 @dataclass(frozen=True)
@@ -71,6 +71,10 @@ class ReproduceConfig:
     # not of the machine: the same on 2 cores or 128, on the local pool or Ray. One thread
     # per job is also the fastest use of the cores while jobs outnumber them.
     torch_threads: int = 1
+    # The fixed-action baseline's grid search (experiments.fixed_action): values per searched
+    # parameter (levels^2 x 3 candidates) and episodes per candidate, on training beds.
+    fixed_action_levels: int = 3
+    fixed_action_episodes: int = 1
 
     def __post_init__(self) -> None:
         for name in ("training_terrains", "held_out_terrains", "train_seeds"):
@@ -81,7 +85,8 @@ class ReproduceConfig:
             raise ValueError("ReproduceConfig.training_terrains is empty: name at least one terrain.")
         if set(self.training_terrains) & set(self.held_out_terrains):
             raise ValueError("ReproduceConfig: a terrain cannot be both a training and a held-out terrain.")
-        for name in ("scripted_episodes", "demo_k", "eval_trials", "finetune_rounds", "torch_threads"):
+        for name in ("scripted_episodes", "demo_k", "eval_trials", "finetune_rounds", "torch_threads",
+                     "fixed_action_levels", "fixed_action_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"ReproduceConfig.{name}={getattr(self, name)} must be >= 1.")
         for name in ("teleop_episodes", "encoder_steps", "iql_steps", "bc_steps"):
@@ -101,20 +106,20 @@ PRESETS = {
     # CI: the whole pipeline on the fastest terrain, minutes.
     "tiny": ReproduceConfig("tiny", ("sand",), ("wood_blocks",), scripted_episodes=3, teleop_episodes=1, demo_k=2,
                             train_seeds=(0,), encoder_steps=20, iql_steps=60, bc_steps=60, finetune_rounds=1,
-                            eval_trials=1, filmstrips=True),
+                            eval_trials=1, filmstrips=True, fixed_action_levels=1),
     # The README's main job: every table and figure, on the two terrains fast enough for
     # minutes (sand ~3x, wood blocks ~1x real time). No held-out terrain: fragmented rocks
     # run at ~0.05-0.1x real time (check-sim), minutes per episode; see "standard".
     "quick": ReproduceConfig("quick", ("sand", "wood_blocks"), (), scripted_episodes=10,
                              teleop_episodes=3, demo_k=3, train_seeds=(0,), encoder_steps=200, iql_steps=3000,
-                             bc_steps=3000, finetune_rounds=2, eval_trials=3),
+                             bc_steps=3000, finetune_rounds=2, eval_trials=3, fixed_action_levels=2),
     # Enough data and training for the learning claims on the two fast training terrains,
     # with red mulch as the unseen terrain: fragmented rocks (~0.05-0.1x real time, 1-3 min per
     # episode here) would make its 5 demos, fine-tuning and evaluation an hour on their
     # own; mulch (~0.3x) keeps the held-out claim measurable in a sitting. Rocks: "paper".
     "standard": ReproduceConfig("standard", ("sand", "wood_blocks"), ("red_mulch",), scripted_episodes=30,
                                 teleop_episodes=6, demo_k=5, train_seeds=(0,), encoder_steps=500, iql_steps=5000,
-                                bc_steps=5000, finetune_rounds=5, eval_trials=5),
+                                bc_steps=5000, finetune_rounds=5, eval_trials=5, fixed_action_levels=2),
     # The paper's scale.
     "paper": ReproduceConfig("paper", ("sand", "pea_pebbles", "marble_chips", "red_mulch", "wood_blocks"),
                              ("fragmented_rocks",), scripted_episodes=100, teleop_episodes=20, demo_k=10,
@@ -314,6 +319,20 @@ class Pipeline:
 
         return self._stage("finetune", key, run)
 
+    def fixed_action(self) -> dict:
+        """The best constant action per training terrain, searched on training beds (the baseline of claim 0)."""
+        from .fixed_action import search
+
+        c = self.cfg
+        key = {"terrains": list(c.training_terrains), "levels": c.fixed_action_levels,
+               "episodes": c.fixed_action_episodes, "sim": _sim_key(c.training_terrains)}
+
+        def run(folder: Path) -> dict:
+            return {"search": search(list(c.training_terrains), c.fixed_action_levels, c.fixed_action_episodes,
+                                     self.workers, folder / "episodes.jsonl")}
+
+        return self._stage("fixed_action", key, run)
+
     def _encoders(self):
         """The frozen encoders of the encoders stage, loaded once per run (it runs before every user)."""
         if getattr(self, "_frozen", None) is None:
@@ -346,7 +365,9 @@ class Pipeline:
         from .evaluate import checkpoint_spec, eval_seeds, evaluate_cells
 
         c = self.cfg
-        key = {"finetune": self.hashes["finetune"], "trials": c.eval_trials}
+        key = {"finetune": self.hashes["finetune"], "fixed_action": self.hashes["fixed_action"],
+               "trials": c.eval_trials}
+        best = self.records["fixed_action"]["outputs"]["search"]
 
         def run(folder: Path) -> dict:
             runs: dict = {}  # (terrain, method, train seed) -> (terrain, policy spec, train seed)
@@ -358,6 +379,8 @@ class Pipeline:
                 # them is paired: on a particle terrain the bed and contact point move a
                 # demonstrator's mean return by more than the methods differ (docs/data.md).
                 if terrain in c.training_terrains:
+                    runs[(terrain, "fixed_action", None)] = (terrain, {"kind": "fixed",
+                                                                       "action": best[terrain]["best"]["action"]}, None)
                     for source in DEMO_SOURCES if c.teleop_episodes else ("scripted",):
                         runs[(terrain, f"demos_{source}", None)] = (terrain, {"kind": "demonstrator",
                                                                               "name": source}, None)
@@ -450,6 +473,7 @@ class Pipeline:
         write_json_atomic(self.out / "config.json", {"config": self.cfg.to_dict(), "versions": versions()})
         t0 = time.perf_counter()
         self.data()
+        self.fixed_action()
         self.encoders()
         self.policies()
         self.finetune()

@@ -32,11 +32,14 @@ from pathlib import Path
 
 from ..runtime.files import write_atomic
 
-TABLE2_METHODS = ("vertical_downward", "demos_scripted", "demos_teleop", "bc", "iql", "iql_finetuned")
-TABLE3_METHODS = ("vertical_downward", "demos_scripted", "demos_teleop", "general", "general_finetuned")
+TABLE2_METHODS = ("vertical_downward", "fixed_action", "demos_scripted", "demos_teleop", "bc", "iql",
+                  "iql_finetuned")
+TABLE3_METHODS = ("vertical_downward", "fixed_action", "demos_scripted", "demos_teleop", "general",
+                  "general_finetuned")
 
 METHOD_LABELS = {
     "vertical_downward": "Vertically downward",
+    "fixed_action": "Best fixed action",
     "demos_scripted": "Demos: scripted",
     "demos_teleop": "Demos: teleop",
     "bc": "Behavioral cloning",

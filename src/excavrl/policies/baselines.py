@@ -96,6 +96,27 @@ class RandomActions:
         return self.rng.uniform(-1.0, 1.0, size=8).astype(np.float32)
 
 
+class FixedAction:
+    """One action held for the whole episode: the baseline that shows how much of a learned
+    policy's return the primitives earn on their own (sweep and rotate already oscillate
+    between their limits without any feedback from the policy)."""
+
+    name = "fixed_action"
+    raw_velocity = False
+
+    def __init__(self, action):
+        action = np.asarray(action, np.float32)
+        if action.shape != (8,) or not np.all(np.abs(action) <= 1.0):
+            raise ValueError(f"FixedAction needs 8 normalised parameters in [-1, 1], got {action.tolist()}.")
+        self.action = action
+
+    def reset(self, rng: np.random.Generator) -> None:
+        pass
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return self.action.copy()
+
+
 POLICIES = {"vertical_downward": VerticalDownward, "scripted": Scripted, "random": RandomActions}
 
 

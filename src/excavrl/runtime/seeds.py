@@ -5,6 +5,7 @@ never overlap, so no two uses of the testbed share a bed and first contact point
     1_000_000 ..    simulated teleoperation (`collect`, `data check-extraction`, `data compare-sources`)
     2_000_000 ..    human teleoperation (`teleop`)
     3_000_000 ..    online fine-tuning episodes, 10_000 per training seed
+    4_000_000 ..    the fixed-action baseline's search (`experiments.fixed_action`)
     5_000_000 ..    evaluation trials (shared by every method: comparisons are paired)
 """
 
@@ -15,6 +16,7 @@ TELEOP_SEED_BASE = 1_000_000  # the simulated operator
 HUMAN_TELEOP_SEED_BASE = 2_000_000
 ONLINE_SEED_BASE = 3_000_000
 ONLINE_SEEDS_PER_TRAINING_SEED = 10_000  # fine-tuning with training seed s uses ONLINE_SEED_BASE + 10_000 s + i
+FIXED_ACTION_SEED_BASE = 4_000_000
 EVAL_SEED_BASE = 5_000_000
 
 
