@@ -576,3 +576,19 @@ def test_wall_time_total_counts_each_stage_once_and_shows_steal():
     total = rows["total (stages before the report)"]
     assert total.startswith("30.0 s") and "this run: 31.0 s" in total  # a rerun's own seconds would say ~0
     assert "earlier run" in rows["data"] and "it had resumed" in rows["train"]
+
+
+def test_the_header_says_which_beds_the_evaluations_ran_on(tmp_path):
+    from excavrl.experiments.report import beds_summary
+
+    assert "not recorded" in beds_summary(make_results())
+    results = make_results()
+    results["beds"] = {"demonstrations": "training", "evaluation": "evaluation",
+                       "per_split": {"training": 64, "evaluation": 64}}
+    text = beds_summary(results)
+    assert "every evaluation ran on evaluation beds (64 per terrain)" in text and "training beds" in text
+    out = tmp_path / "run"
+    out.mkdir()
+    _write(out, results)
+    write_report(out, n_boot=N_BOOT)
+    assert text in (out / "report.md").read_text()

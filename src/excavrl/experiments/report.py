@@ -563,6 +563,17 @@ def _wall_rows(results: dict) -> list[tuple[str, str]]:
     return rows
 
 
+def beds_summary(results: dict) -> str:
+    """Which beds the run's evaluations drew from, or that the run did not record it."""
+    beds = results.get("beds")
+    if not beds:
+        return "Beds: not recorded (a run from before training and evaluation beds were separate)."
+    n = beds.get("per_split", {})
+    return (f"Beds: every evaluation ran on {beds['evaluation']} beds ({n.get('evaluation', '?')} per terrain), "
+            f"none of which produced demonstrations, fine-tuning episodes or the fixed-action search (those drew "
+            f"from the {n.get('training', '?')} {beds['demonstrations']} beds).")
+
+
 def code_summary(results: dict) -> str:
     """Every distinct code version behind the report's numbers, with the stages each computed."""
     stages = results.get("stage_code")
@@ -600,7 +611,8 @@ def render_markdown(results: dict, tables: list, claims: list[dict], figures: di
     out = [f"# excavrl reproduction report: preset `{results['preset']}`", "",
            f"Git commit `{v.get('git_commit')}`; terrains: training {', '.join(results['terrains']['training'])}; "
            f"held out {', '.join(results['terrains']['held_out']) or 'none'}. How each number is computed: "
-           "docs/report.md.", "", code_summary(results), "", "## The paper's claims", "", _claim_counts(claims), "",
+           "docs/report.md.", "", beds_summary(results), "", code_summary(results), "",
+           "## The paper's claims", "", _claim_counts(claims), "",
            "| # | Claim | Paper | This run | Verdict | Rests on |", "|---|---|---|---|---|---|"]
     out += [f"| {c['id']} | {_md_escape(c['claim'])} | {_md_escape(c['paper'])} | {_md_escape(c['measured'])} | "
             f"**{c['verdict']}** | {_md_escape(c['rests_on'])} |" for c in claims]
@@ -644,7 +656,7 @@ def render_html(results: dict, tables: list, claims: list[dict], figures: dict[s
            f"<p>Git commit <code>{e(str(v.get('git_commit')))}</code>; training terrains "
            f"{e(', '.join(results['terrains']['training']))}; held out "
            f"{e(', '.join(results['terrains']['held_out']) or 'none')}.</p>",
-           f"<p>{e(code_summary(results).replace('**', ''))}</p>",
+           f"<p>{e(beds_summary(results))}</p>", f"<p>{e(code_summary(results).replace('**', ''))}</p>",
            "<h2>The paper's claims</h2>", f"<p>{e(_claim_counts(claims))}</p>",
            "<table><thead><tr><th>#</th><th>Claim</th><th>Paper</th><th>This run</th><th>Verdict</th>"
            "<th>Rests on</th></tr></thead><tbody>"]

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from ..data.episodes import DEMO_SOURCES
+from ..envs import PenetrationConfig
 from ..runtime.executor import current_executor, record_tasks
 from ..runtime.files import short_hash, write_json_atomic
 from ..runtime.parallel import default_workers, run_tasks, torch_threads
@@ -443,6 +444,7 @@ class Pipeline:
             for csv in sorted((self.out / stage).rglob("curves.csv")):
                 curves[str(csv.parent.relative_to(self.out))] = str(csv.relative_to(self.out))
         z_points, z_terrains, probe, products_probe, products_k = self._z_demo_points()
+        beds = PenetrationConfig()
         results = {
             "preset": c.preset, "config": c.to_dict(), "versions": versions(),
             "terrains": {"training": list(c.training_terrains), "held_out": list(c.held_out_terrains)},
@@ -463,6 +465,11 @@ class Pipeline:
             "stage_hashes": dict(self.hashes),
             # The code version each stage's numbers came from (None: recorded before versions were kept).
             "stage_code": {n: r.get("code") for n, r in self.records.items()},
+            # Which beds each use drew from (envs.PenetrationConfig.bed_range): evaluation never
+            # runs on a bed that made demonstrations, fine-tuning episodes or the fixed-action search.
+            "beds": {"demonstrations": "training", "fixed_action_search": "training", "finetuning": "training",
+                     "evaluation": "evaluation",
+                     "per_split": {"training": beds.training_beds, "evaluation": beds.evaluation_beds}},
         }
         write_json_atomic(self.out / "results.json", results)
         return write_report(self.out, progress=lambda m: self.log(f"  report: {m}"))
