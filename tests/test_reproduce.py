@@ -149,7 +149,9 @@ def test_tiny_pipeline_end_to_end_resumes_after_an_interruption(tmp_path):
         rows = list(csv.DictReader(open(tmp_path / name)))
         assert rows and "return_mean" in rows[0]
     html = (tmp_path / "report.html").read_text()
-    assert "data:image/png;base64," in html and len(report["claims"]) == 6
+    assert "data:image/png;base64," in html and len(report["claims"]) == 7
+    assert "every evaluation ran on evaluation beds" in html and "Code behind these numbers" in html
+    assert results["stage_code"]["fixed_action"]["source_hash"] == results["stage_code"]["evaluate"]["source_hash"]
     assert (tmp_path / "report.md").read_text().count("|") > 20
 
 

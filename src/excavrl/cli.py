@@ -125,9 +125,31 @@ def _executor(kind: ExecutorKind | None, address: str | None):
 
 
 @app.command()
-def terrains() -> None:
+def terrains(
+    spec: Annotated[str | None, typer.Option(
+        help="A TOML file with [terrains.<id>] tables (the fields of TerrainSpec, as in a reproduce "
+             "--config): validate them and list them with the built-in terrains.")] = None,
+) -> None:
     """List the terrain specs."""
     from .terrains import get_terrain, terrain_names
+
+    if spec is not None:
+        import tomllib
+
+        from .experiments.config_file import register_user_terrains
+
+        path = Path(spec)
+        try:
+            tables = tomllib.loads(path.read_text()).get("terrains", {})
+            if not tables:
+                raise ValueError(f"{path} has no [terrains.<id>] table: write one per terrain, with the fields "
+                                 "of TerrainSpec (docs/physics.md, 'Terrains').")
+            names = register_user_terrains(tables)
+        except FileNotFoundError:
+            _fail(FileNotFoundError(f"{path}: no such terrain file."))
+        except (ValueError, TypeError, tomllib.TOMLDecodeError) as exc:
+            _fail(ValueError(f"{path}: {exc}"))
+        console.print(f"{path}: {len(names)} valid terrain(s): {', '.join(names)}")
 
     table = Table(title="excavrl terrains")
     table.add_column("id", no_wrap=True)
@@ -558,6 +580,12 @@ def reproduce(
              "unseen) | tiny (CI)")] = Preset.quick,
     out: Annotated[str | None, typer.Option(
         help="Output folder (resumes a run of the same config). Default: runs/<preset>.")] = None,
+    config: Annotated[str | None, typer.Option(
+        help="A TOML config file instead of --preset: ReproduceConfig's fields, and user terrains as "
+             "[terrains.<id>] tables (start from a shipped preset: src/excavrl/experiments/presets/).")] = None,
+    set_: Annotated[list[str] | None, typer.Option(
+        "--set", help="Override one field of the preset or config, KEY=VALUE in TOML syntax (repeatable), "
+                      "e.g. --set eval_trials=20.")] = None,
     workers: Annotated[int, typer.Option(help=WORKERS_HELP)] = 0,
     executor: ExecutorOption = None,
     address: AddressOption = None,
@@ -573,12 +601,16 @@ def reproduce(
     = False,
 ) -> None:
     """Reproduce the paper in simulation: datasets, encoders, BC/IQL, fine-tuning, evaluation, report."""
+    from .experiments.config_file import load_config, preset_path
     from .experiments.reproduce import Pipeline
-    from .experiments.reproduce import preset as get_preset
     from .runtime.parallel import default_workers
 
     preset = preset.value
-    out = out or str(Path("runs") / preset)
+    try:
+        cfg = load_config(config or preset_path(preset), set_ or ())
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(exc)
+    out = out or str(Path("runs") / cfg.preset)
     if plan or summarize:
         _existing(out, "--out", "Give the folder of a run started by `excavrl reproduce` (--out, "
                                 "default runs/<preset>).")
@@ -588,7 +620,6 @@ def reproduce(
     if summarize:
         _print_summary(out)
         return
-    cfg = get_preset(preset)
     _torch_threads()
     try:
         with _executor(executor, address):

@@ -103,30 +103,14 @@ class ReproduceConfig:
         return dataclasses.asdict(self)
 
 
-PRESETS = {
-    # CI: the whole pipeline on the fastest terrain, minutes.
-    "tiny": ReproduceConfig("tiny", ("sand",), ("wood_blocks",), scripted_episodes=3, teleop_episodes=1, demo_k=2,
-                            train_seeds=(0,), encoder_steps=20, iql_steps=60, bc_steps=60, finetune_rounds=1,
-                            eval_trials=1, filmstrips=True, fixed_action_levels=1),
-    # The README's main job: every table and figure, on the two terrains fast enough for
-    # minutes (sand ~3x, wood blocks ~1x real time). No held-out terrain: fragmented rocks
-    # run at ~0.05-0.1x real time (check-sim), minutes per episode; see "standard".
-    "quick": ReproduceConfig("quick", ("sand", "wood_blocks"), (), scripted_episodes=10,
-                             teleop_episodes=3, demo_k=3, train_seeds=(0,), encoder_steps=200, iql_steps=3000,
-                             bc_steps=3000, finetune_rounds=2, eval_trials=3, fixed_action_levels=2),
-    # Enough data and training for the learning claims on the two fast training terrains,
-    # with red mulch as the unseen terrain: fragmented rocks (~0.05-0.1x real time, 1-3 min per
-    # episode here) would make its 5 demos, fine-tuning and evaluation an hour on their
-    # own; mulch (~0.3x) keeps the held-out claim measurable in a sitting. Rocks: "paper".
-    "standard": ReproduceConfig("standard", ("sand", "wood_blocks"), ("red_mulch",), scripted_episodes=30,
-                                teleop_episodes=6, demo_k=5, train_seeds=(0,), encoder_steps=500, iql_steps=5000,
-                                bc_steps=5000, finetune_rounds=5, eval_trials=5, fixed_action_levels=2),
-    # The paper's scale.
-    "paper": ReproduceConfig("paper", ("sand", "pea_pebbles", "marble_chips", "red_mulch", "wood_blocks"),
-                             ("fragmented_rocks",), scripted_episodes=100, teleop_episodes=20, demo_k=10,
-                             train_seeds=(0, 1, 2), encoder_steps=2000, iql_steps=20_000, bc_steps=20_000,
-                             finetune_rounds=20, eval_trials=10),
-}
+def _load_presets() -> dict:
+    """The shipped presets, one TOML file each (experiments/presets/): the files a user copies."""
+    from .config_file import PRESETS_DIR, load_config
+
+    return {p.stem: load_config(p) for p in sorted(PRESETS_DIR.glob("*.toml"))}
+
+
+PRESETS = _load_presets()
 
 
 def preset(name: str) -> ReproduceConfig:

@@ -9,6 +9,9 @@ ordering of the materials is kept. Numbers and sources: docs/physics.md.
 
 from __future__ import annotations
 
+import json
+import os
+
 from .spec import TerrainSpec
 
 TRAINING_TERRAINS = ("sand", "pea_pebbles", "marble_chips", "red_mulch", "wood_blocks")
@@ -149,3 +152,14 @@ register(TerrainSpec(
     sources="Density: granite 2650-2750 kg/m^3; friction: fractured rock 0.6-0.8.",
     spec_version=3,  # v3: chipped-block hulls (v2: 45-80 mm hulls of points on an ellipsoid)
 ))
+
+
+def _register_from_environment() -> None:
+    """User terrains of a config file (`experiments.config_file`) reach every worker process
+    through EXCAVRL_TERRAINS (JSON): a process registers them when it imports the catalog."""
+    for fields in json.loads(os.environ.get("EXCAVRL_TERRAINS", "[]")):
+        register(TerrainSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}),
+                 replace=True)
+
+
+_register_from_environment()
