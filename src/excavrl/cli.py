@@ -789,7 +789,7 @@ def finetune(
     from .data.collect import CollectionRequest
     from .data.collect import collect as run_collect
     from .data.store import staged_episodes
-    from .experiments.reproduce import _online_collector
+    from .experiments.reproduce import online_collector
     from .learning import FinetuneConfig, load_agent
     from .learning import finetune as run_finetune
 
@@ -804,7 +804,7 @@ def finetune(
             run_collect([CollectionRequest(terrain, "scripted", demos)], dd)
             offline += staged_episodes(dd, terrain, "scripted")[:demos]
         _torch_threads()
-        run_finetune(agent, _online_collector(terrain, seed), offline, terrain, out,
+        run_finetune(agent, online_collector(terrain, seed), offline, terrain, out,
                      FinetuneConfig(rounds=rounds, seed=seed), encoders=enc, progress=True)
     except ValueError as exc:
         _fail(exc)

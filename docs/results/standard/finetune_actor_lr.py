@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from excavrl.experiments.evaluate import eval_seeds
-from excavrl.experiments.reproduce import PRESETS, _episodes_of, _online_collector
+from excavrl.experiments.reproduce import PRESETS, _episodes_of, online_collector
 from excavrl.learning import FinetuneConfig, finetune, load_agent, load_policy
 from excavrl.policies.rollout import run_episode
 from excavrl.runtime.parallel import env_for
@@ -39,7 +39,7 @@ def main(run: Path, terrain: str = "sand") -> None:
     for actor_lr in (None, 3e-5):
         agent, enc, _ = load_agent(source)
         dest = Path(tempfile.mkdtemp()) / "ft"
-        finetune(agent, _online_collector(terrain, 0), offline, terrain, dest,
+        finetune(agent, online_collector(terrain, 0), offline, terrain, dest,
                  FinetuneConfig(rounds=5, seed=0, actor_lr=actor_lr), encoders=enc)
         score(dest, f"fine-tuned, actor LR {actor_lr or 3e-4:g}")
         shutil.rmtree(dest.parent)

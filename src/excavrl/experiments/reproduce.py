@@ -641,7 +641,7 @@ def _run_finetune_job(job: _FinetuneJob) -> str:
                    if job.kind == "general" else _episodes_of(out, job.seeds, job.terrain))
         if job.held_out:
             offline = offline + _episodes_of(out, job.seeds, job.terrain, "scripted")  # its z_demo comes from these
-        finetune(agent, _online_collector(job.terrain, job.seed), offline, job.terrain, dest,
+        finetune(agent, online_collector(job.terrain, job.seed), offline, job.terrain, dest,
                  FinetuneConfig(rounds=job.rounds, seed=job.seed), encoders=enc)
         write_json_atomic(done, {"job": _finetune_record(job), "wall_s": time.perf_counter() - t0})
     return f"fine-tuned {job.kind} on {job.terrain}, seed {job.seed}: {time.perf_counter() - t0:.0f} s"
@@ -672,7 +672,7 @@ def _filmstrip_job(task: tuple) -> tuple[str, str, str | None]:
     return terrain, name, None
 
 
-def _online_collector(terrain: str, seed: int):
+def online_collector(terrain: str, seed: int):
     """`collect(policy, n)` for fine-tuning: episodes of the current policy on `terrain`."""
     from ..data.recording import record_episode
     from ..runtime.parallel import env_for
