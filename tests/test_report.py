@@ -578,6 +578,21 @@ def test_wall_time_total_counts_each_stage_once_and_shows_steal():
     assert "earlier run" in rows["data"] and "it had resumed" in rows["train"]
 
 
+def test_ablations_get_their_own_table_with_paired_differences():
+    from excavrl.experiments.tables import table4
+
+    results = make_results()
+    assert table4(results, all_cell_stats(results["cells"], n_boot=N_BOOT)) is None
+    rng = np.random.default_rng(9)
+    for t in TRAINING:  # IQL without encoders: 10 points below IQL
+        results["cells"][t]["iql_no_encoders"] = {"n": 20, "trials": make_trials(rng, {**GOOD["iql"], "ret": -40.0},
+                                                                              20, [0, 1])}
+    results["methods"] = [*METHODS, "iql_no_encoders"]
+    table = table4(results, all_cell_stats(results["cells"], n_boot=N_BOOT))
+    assert table.header[2:] == ("Offline RL π_j (IQL)", "π_j without encoders")
+    assert any(n.startswith("Offline RL π_j (IQL) − iql_no_encoders on Sand: paired IQM +1") for n in table.notes)
+
+
 def test_the_header_says_which_beds_the_evaluations_ran_on(tmp_path):
     from excavrl.experiments.report import beds_summary
 

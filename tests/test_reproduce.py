@@ -2,6 +2,7 @@
 
 import csv
 import json
+from pathlib import Path
 
 import pytest
 
@@ -121,13 +122,15 @@ def test_tiny_pipeline_end_to_end_resumes_after_an_interruption(tmp_path):
     assert not (tmp_path / "results.json").exists()
     log2 = []
     report = _pipe(tmp_path, log2).run()
-    for stage in ("data", "fixed_action", "encoders", "policies", "finetune"):
+    for stage in ("data", "fixed_action", "encoders", "policies", "ablations", "finetune"):
         assert any(f"stage {stage}: up to date" in m for m in log2), stage
     assert any("stage evaluate: running" in m for m in log2)
     results = json.loads((tmp_path / "results.json").read_text())
-    assert results["skipped_stages"] == ["data", "encoders", "finetune", "fixed_action", "policies"]
+    assert results["skipped_stages"] == ["ablations", "data", "encoders", "finetune", "fixed_action", "policies"]
     # The best fixed action runs on the training terrain only, searched on training beds.
     assert "fixed_action" in results["cells"]["sand"] and "fixed_action" not in results["cells"]["wood_blocks"]
+    # The ablation (IQL without encoders) trained and evaluated beside IQL, in Table 4.
+    assert "iql_no_encoders" in results["cells"]["sand"] and (tmp_path / "table4.md").is_file()
     assert set(results["cells"]) == {"sand", "wood_blocks"}
     assert results["cells"]["sand"]["iql"]["n"] == 1 and "general_finetuned" in results["cells"]["wood_blocks"]
     # Every method of a terrain, the demonstrators included, runs on the same evaluation seeds (paired).
@@ -224,6 +227,30 @@ def test_another_held_out_terrain_reruns_finetuning_but_not_the_encoders_or_poli
     assert skipped(("wood_blocks",)) == set()
     assert skipped(("wood_blocks",)) == {"data", "encoders", "policies", "finetune"}
     assert skipped(("wood_blocks", "red_mulch")) == {"encoders", "policies"}  # its demos: new z_demo, fine-tuning
+
+
+def test_the_ablations_stage_trains_each_variant_for_every_seed(tmp_path, monkeypatch):
+    import dataclasses
+
+    from excavrl.experiments import reproduce
+
+    cfg = dataclasses.replace(PRESETS["tiny"], training_terrains=("sand", "wood_blocks"), held_out_terrains=(),
+                              train_seeds=(0, 1), ablations=("iql_no_encoders", "general_unjammed_scale"))
+    jobs = []
+    monkeypatch.setattr(reproduce, "run_tasks", lambda fn, tasks, *a, **k: jobs.extend(tasks) or [])
+    pipe = Pipeline(cfg, tmp_path, workers=1, log=lambda m: None)
+    pipe.hashes["encoders"] = "e"
+    pipe._seeds = {}
+    pipe.ablations()
+    by = {(Path(j.dest).relative_to(tmp_path).parts[1:3], j.seed): j for j in jobs}
+    assert len(jobs) == 2 * 2 + 1 * 2  # per-terrain variant on 2 terrains, general variant once, 2 seeds each
+    sand = by[(("iql_no_encoders", "sand"), 1)]
+    assert sand.kind == "iql" and not sand.encoders and sand.terrains == ("sand",)
+    general = by[(("general_unjammed_scale", "all"), 0)]
+    assert general.encoders and general.settings["reward_scaling"] == "unjammed_range"
+    assert general.terrains == ("sand", "wood_blocks")
+    with pytest.raises(ValueError, match="Unknown ablation 'no_such'.*iql_no_encoders"):
+        dataclasses.replace(cfg, ablations=("no_such",))
 
 
 def test_a_finished_finetuning_job_is_kept_and_a_changed_one_runs_again(tmp_path):

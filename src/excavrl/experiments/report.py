@@ -60,7 +60,7 @@ import numpy as np
 from ..runtime.files import write_atomic
 from . import figures as fg
 from .stats import BOOT_SEED, N_BOOT, all_cell_stats, jamming_free_rate, paired_difference, pooled_trials, wilson_ci
-from .tables import table2, table3, write_table
+from .tables import table2, table3, table4, write_table
 
 RESULTS_FILE = "results.json"
 FIGURES_DIR = "figures"
@@ -705,7 +705,7 @@ def write_report(out_dir: str | Path, *, n_boot: int = N_BOOT, seed: int = BOOT_
         if missing:
             skipped[f"cells.{t}"] = f"no trials for {', '.join(missing)}"
     say("tables")
-    tables = [table2(results, stats), table3(results, stats)]
+    tables = [t for t in (table2(results, stats), table3(results, stats), table4(results, stats)) if t is not None]
     files = [p for t in tables for p in write_table(t, out_dir)]
     say("figures")
     figures = _make_figures(results, stats, out_dir, skipped)

@@ -41,6 +41,7 @@ from ..runtime.files import short_hash, write_json_atomic
 from ..runtime.parallel import default_workers, run_tasks, torch_threads
 from ..runtime.provenance import CPUShare, TreeMemory, code_version, versions
 from ..terrains import get_terrain
+from .ablations import get_ablation
 
 # The evaluation starts this many trials of every cell before the rest of any cell, so a
 # run summarized while it evaluates (`summarize_evaluation`) has every cell measured.
@@ -76,10 +77,14 @@ class ReproduceConfig:
     # parameter (levels^2 x 3 candidates) and episodes per candidate, on training beds.
     fixed_action_levels: int = 3
     fixed_action_episodes: int = 1
+    # Policies retrained with one thing taken away (experiments.ablations), evaluated beside the full ones.
+    ablations: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        for name in ("training_terrains", "held_out_terrains", "train_seeds"):
+        for name in ("training_terrains", "held_out_terrains", "train_seeds", "ablations"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
+        for name in self.ablations:
+            get_ablation(name)  # unknown names fail here, naming the valid ones
         for t in self.training_terrains + self.held_out_terrains:
             get_terrain(t)  # unknown ids fail here, naming the valid ones
         if not self.training_terrains:
@@ -249,11 +254,40 @@ class Pipeline:
                 for algo, n in (("iql", c.iql_steps), ("bc", c.bc_steps))}
 
     def train_task(self, kind: str, terrain: str | None, seed: int) -> _TrainJob:
-        """The job training policy `kind` ("iql", "bc", "general") on `terrain` (None: all training terrains)."""
+        """The job training policy `kind` ("iql", "bc", "general", or an ablation's name) on `terrain`
+        (None: all training terrains)."""
         c = self.cfg
+        if kind in c.ablations:
+            a = get_ablation(kind)
+            return _TrainJob(str(self.out), self._seeds, "iql", c.training_terrains if terrain is None else (terrain,),
+                             str(self._ablation_dir(kind, terrain, seed)), seed,
+                             {**self.train_settings()["iql"], **a.iql}, c.torch_threads, a.encoders)
         settings = self.train_settings()["bc" if kind == "bc" else "iql"]
         return _TrainJob(str(self.out), self._seeds, kind, c.training_terrains if terrain is None else (terrain,),
                          str(self._policy_dir(kind, terrain, seed)), seed, settings, c.torch_threads)
+
+    def _ablation_dir(self, name: str, terrain: str | None, seed: int) -> Path:
+        return self.out / "ablations" / name / (terrain or "all") / f"seed{seed}"
+
+    def ablations(self) -> dict:
+        """Train every ablation of the config (experiments.ablations) for every training seed."""
+        c = self.cfg
+        key = {"encoders": self.hashes["encoders"], **self.train_settings(), "seeds": c.train_seeds,
+               "terrains": c.training_terrains, "torch_threads": c.torch_threads,
+               "ablations": {n: dataclasses.asdict(get_ablation(n)) for n in c.ablations}}
+
+        def run(folder: Path) -> dict:
+            jobs = []
+            for name in c.ablations:
+                terrains = [None] if get_ablation(name).kind == "general" else list(c.training_terrains)
+                jobs += [(name, t, seed) for seed in c.train_seeds for t in terrains]
+            if jobs:
+                run_tasks(_run_train_job, [self.train_task(*j) for j in jobs], self.job_workers(),
+                          "ablations (IQL variants)", on_result=lambda m: self.log(f"  {m}"),
+                          start_method="forkserver", cpus=c.torch_threads)
+            return {}
+
+        return self._stage("ablations", key, run)
 
     def job_workers(self) -> int:
         """How many training or fine-tuning jobs run at once: the workers' CPUs, `torch_threads` to a job."""
@@ -351,7 +385,7 @@ class Pipeline:
 
         c = self.cfg
         key = {"finetune": self.hashes["finetune"], "fixed_action": self.hashes["fixed_action"],
-               "trials": c.eval_trials}
+               "ablations": self.hashes["ablations"], "trials": c.eval_trials}
         best = self.records["fixed_action"]["outputs"]["search"]
 
         def run(folder: Path) -> dict:
@@ -376,6 +410,13 @@ class Pipeline:
                     for s in c.train_seeds:
                         runs[(terrain, method, s)] = (terrain, checkpoint_spec(self._policy_dir(method, dir_terrain, s),
                                                                                z), s)
+                for name in c.ablations:
+                    a = get_ablation(name)
+                    if a.kind == "iql" and terrain not in c.training_terrains:
+                        continue
+                    for s in c.train_seeds:
+                        path = self._ablation_dir(name, terrain if a.kind == "iql" else None, s)
+                        runs[(terrain, name, s)] = (terrain, checkpoint_spec(path, z if a.encoders else None), s)
             trials = evaluate_cells(runs, eval_seeds(c.eval_trials), self.workers, "evaluate (every cell)",
                                     log=folder / "trials.jsonl", first=FIRST_TRIALS)
             cells: dict = {terrain: {} for terrain in c.training_terrains + c.held_out_terrains}
@@ -432,7 +473,7 @@ class Pipeline:
         results = {
             "preset": c.preset, "config": c.to_dict(), "versions": versions(),
             "terrains": {"training": list(c.training_terrains), "held_out": list(c.held_out_terrains)},
-            "methods": list(METHODS),
+            "methods": [*METHODS, *c.ablations],
             "cells": {t: {m: {"n": len(tr), "trials": tr} for m, tr in row.items()} for t, row in cells.items()},
             "training_curves": curves,
             "z_demo": {"points": z_points, "terrains": z_terrains, "probe_accuracy": probe,
@@ -467,6 +508,7 @@ class Pipeline:
         self.fixed_action()
         self.encoders()
         self.policies()
+        self.ablations()
         self.finetune()
         self.evaluate()
         films = self.filmstrips()["outputs"]
@@ -586,6 +628,7 @@ class _TrainJob:
     seed: int
     settings: dict  # IQLConfig / BCConfig fields
     threads: int  # torch threads (ReproduceConfig.torch_threads)
+    encoders: bool = True  # False: s = c (an ablation without the encoders)
 
     def __str__(self) -> str:
         return f"train {self.kind} on {', '.join(self.terrains)}, seed {self.seed} -> {self.dest}"
@@ -597,7 +640,7 @@ def _run_train_job(job: _TrainJob) -> str:
     t0 = time.perf_counter()
     with torch_threads(job.threads):
         eps = [ep for t in job.terrains for ep in _episodes_of(Path(job.out), job.seeds, t)]
-        enc = load_encoders(Path(job.out) / "encoders" / "encoders")
+        enc = load_encoders(Path(job.out) / "encoders" / "encoders") if job.encoders else None
         if job.kind == "bc":
             train_bc(eps, job.dest, BCConfig(seed=job.seed, **job.settings), encoders=enc)
         else:

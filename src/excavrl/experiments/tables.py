@@ -47,6 +47,11 @@ METHOD_LABELS = {
     "iql_finetuned": "Fine-tuned π_j",
     "general": "General policy π̄",
     "general_finetuned": "Fine-tuned π̄",
+    "iql_no_encoders": "π_j without encoders",
+    "general_no_encoders": "π̄ without encoders",
+    "iql_unjammed_scale": "π_j, unjammed reward scale",
+    "iql_no_reward_scale": "π_j, unscaled rewards",
+    "general_unjammed_scale": "π̄, unjammed reward scale",
 }
 TERRAIN_LABELS = {
     "sand": "Sand", "pea_pebbles": "Pea pebbles", "marble_chips": "Marble chips", "red_mulch": "Red mulch",
@@ -211,6 +216,34 @@ def table3(results: dict, stats: dict[str, dict[str, dict]]) -> Table:
     """Paper Table 3: the general policy (all training datasets) and its fine-tuned version, held-out terrain incl."""
     return build_table("table3", "Table 3: one general policy learned on all training datasets", TABLE3_METHODS,
                        _terrains(results), stats)
+
+
+def table4(results: dict, stats: dict[str, dict[str, dict]]) -> Table | None:
+    """The ablations (experiments.ablations) beside the policies they ablate, with the paired
+    difference full - ablation per terrain in the notes; None when the run has none."""
+    from .ablations import ABLATIONS
+    from .stats import paired_difference
+
+    names = [m for m in results["methods"] if m in ABLATIONS]
+    if not names:
+        return None
+    methods = []
+    for kind in ("iql", "general"):
+        mine = [n for n in names if ABLATIONS[n].kind == kind]
+        methods += [kind, *mine] if mine else []
+    notes = []
+    for name in names:
+        base = ABLATIONS[name].kind
+        for t in _terrains(results):
+            cells = results["cells"].get(t, {})
+            if base in cells and name in cells:
+                p = paired_difference(cells[base]["trials"], cells[name]["trials"])
+                if p is not None and len(p["seeds"]) > 1:
+                    notes.append(f"{method_label(base)} − {name} on {terrain_label(t)}: paired IQM "
+                                 f"{p['iqm']:+.2f} [{p['iqm_ci_low']:+.2f}, {p['iqm_ci_high']:+.2f}] over "
+                                 f"{len(p['seeds'])} seeds (> 0: the ablated part helps).")
+    return build_table("table4", "Table 4: ablations, each beside the policy it ablates", methods,
+                       _terrains(results), stats, notes)
 
 
 def write_table(table: Table, out_dir: str | Path) -> list[Path]:
