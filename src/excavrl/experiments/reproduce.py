@@ -422,7 +422,8 @@ class Pipeline:
             cells: dict = {terrain: {} for terrain in c.training_terrains + c.held_out_terrains}
             for (terrain, method, _), tr in trials.items():  # seeds of one method in order: seed 0's trials first
                 cells[terrain].setdefault(method, []).extend(tr)
-            cells = {t: dict(sorted(row.items(), key=lambda kv: METHODS.index(kv[0]))) for t, row in cells.items()}
+            order = [*METHODS, *c.ablations]
+            cells = {t: dict(sorted(row.items(), key=lambda kv: order.index(kv[0]))) for t, row in cells.items()}
             write_json_atomic(folder / "cells.json", cells)
             return {"cells": str(folder / "cells.json")}
 
