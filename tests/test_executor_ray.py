@@ -117,9 +117,9 @@ def test_the_tiny_pipeline_gives_the_same_weights_and_trials_on_the_local_pool_a
     from excavrl.experiments.reproduce import PRESETS, Pipeline
 
     torch.set_num_threads(1)  # the encoders train in the driver: the same threads for both runs
-    # The tiny preset on sand alone and without filmstrips: every stage that runs tasks, in
-    # a third of the time (wood blocks' episodes and the filmstrips' rendering are the slow part).
-    cfg = dataclasses.replace(PRESETS["tiny"], held_out_terrains=(), filmstrips=False)
+    # The tiny preset on sand alone, without filmstrips and ablations: every kind of stage that
+    # runs tasks, in a third of the time (wood blocks' episodes and the rendering are the slow part).
+    cfg = dataclasses.replace(PRESETS["tiny"], held_out_terrains=(), filmstrips=False, ablations=())
     runs = {}
     for name, executor in (("local", LocalExecutor()), ("ray", RayExecutor())):
         with use_executor(executor):
@@ -135,7 +135,8 @@ def test_the_tiny_pipeline_gives_the_same_weights_and_trials_on_the_local_pool_a
     from excavrl.experiments.plan import plan_run
 
     plan = plan_run(tmp_path / "ray", (2,), "wall")
-    assert plan["stages"]["evaluate"]["tasks"] == 8 and plan["stages"]["policies"]["tasks"] == 3
+    # 9 cells of one trial: the plunge, the fixed action, 2 demonstrators, BC, IQL, fine-tuned IQL, general x 2
+    assert plan["stages"]["evaluate"]["tasks"] == 9 and plan["stages"]["policies"]["tasks"] == 3
     for name, st in plan["stages"].items():
         assert st["predicted_s"]["2"] == pytest.approx(st["measured_s"], rel=0.05, abs=0.5), name
 
