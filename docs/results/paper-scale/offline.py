@@ -1,8 +1,7 @@
-"""Issue 4's offline claims on the paper-scale datasets, in the time one sitting has.
+"""Issue 4's offline claims on the paper-scale datasets, as a part of the paper preset run on its own.
 
-The paper preset (`excavrl reproduce --preset paper`) needs about 5 hours on this 2-core
-machine, more than a session here lasts, and its checkpoints do not survive a session.
-This script runs its offline part on the same run folder: per-terrain IQL and BC for the
+The paper preset (`excavrl reproduce --preset paper`) needed about 5 hours on a 2-core
+Intel Xeon @ 2.00 GHz with the previous physics (2026-12-16). This script runs its offline part on the same run folder: per-terrain IQL and BC for the
 three training seeds with the paper preset's settings, in the pipeline's own folders and
 through the pipeline's own training job (so `reproduce` later finds them done), then
 evaluates both on the 10 shared evaluation seeds per terrain. Fine-tuning and the general

@@ -24,7 +24,7 @@ the rocks are). What each latent must explain is a whole stretch of transitions,
 
 Summing is what the ELBO asks for, and it matters: with one decoded step per z_t and the
 demo's error averaged over its ~100 steps, a latent could win at most one step's error
-for its KL, and at the paper's data scale both collapsed to the prior (stop 15,
+for its KL, and at the paper's data scale both collapsed to the prior (2026-12-16,
 docs/learning.md).
 
 Loss per VAE: reconstruction + beta_KL(step) * KL(q || N(0, I)), beta_KL rising linearly
