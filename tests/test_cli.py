@@ -141,6 +141,21 @@ def test_check_sim_reruns_episodes_logged_with_other_physics(tmp_path):
     assert rerun["episode_return"] == rows[0]["episode_return"]
 
 
+def test_check_sim_reruns_the_scripted_episodes_of_another_demonstrator_version(tmp_path, monkeypatch):
+    from excavrl.policies.baselines import Scripted
+
+    out = tmp_path / "check.json"
+    args = _check_sim_on_sand(out, episodes=1)
+    assert runner.invoke(app, args).exit_code == 0
+    log = tmp_path / "check.json.episodes.jsonl"
+    first = len(log.read_text().splitlines())
+    monkeypatch.setattr(Scripted, "version", Scripted.version + 1)
+    assert runner.invoke(app, args).exit_code == 0
+    rerun = [json.loads(line) for line in log.read_text().splitlines()][first:]
+    assert [r["policy"] for r in rerun] == ["scripted"]  # the plunge and fixed actions stay
+    assert rerun[0]["sim_key"].endswith(f"/v{Scripted.version}")
+
+
 def test_random_episodes_leave_the_terrains_force_statistics_alone():
     from excavrl.experiments.check_sim import terrain_row
 

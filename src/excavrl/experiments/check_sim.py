@@ -15,7 +15,7 @@ import numpy as np
 
 from ..envs import PenetrationConfig
 from ..envs.config import physics_key
-from ..policies.baselines import make_policy
+from ..policies.baselines import POLICIES, make_policy
 from ..policies.rollout import run_episode
 from ..runtime.episode_log import read_log, run_resumable
 from ..runtime.parallel import env_for, run_tasks
@@ -41,15 +41,19 @@ def _episode(task) -> dict:
     out["task_key"] = _task_key(task)
     out.pop("depth_trace_m")
     out["fixed"] = fixed
-    out["sim_key"] = sim_key(terrain)
+    out["sim_key"] = sim_key(terrain, policy)
     return out
 
 
-@cache
-def sim_key(terrain: str) -> str:
-    """Names the physics an episode ran with (terrain spec and env config): a resumed
-    log reuses only the episodes of the physics it runs now."""
-    return physics_key(terrain)
+_physics_key = cache(physics_key)
+
+
+def sim_key(terrain: str, policy: str) -> str:
+    """Names the physics an episode ran with (terrain spec and env config) and, for a
+    versioned demonstrator, its rules: a resumed log reuses only the episodes of the
+    physics and demonstrators it runs now."""
+    version = getattr(POLICIES.get(policy), "version", None)
+    return _physics_key(terrain) + (f"/v{version}" if version is not None else "")
 
 
 def _strip(task) -> int:
@@ -85,7 +89,8 @@ def _run_resumable(tasks: list, workers: int, json_path: str | None) -> list[dic
         prepare(tasks)
         return run_tasks(_episode, tasks, workers, "check-sim episodes")
     return run_resumable(_episode, tasks, _task_key, Path(str(json_path) + ".episodes.jsonl"),
-                         lambda row: row.get("sim_key") == sim_key(row["terrain"]), workers, "check-sim episodes",
+                         lambda row: row.get("sim_key") == sim_key(row["terrain"], row["policy"]),
+                         workers, "check-sim episodes",
                          # a report rebuilt from a complete log settles nothing
                          before=prepare)
 

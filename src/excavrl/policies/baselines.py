@@ -32,7 +32,10 @@ class ScriptedRules:
     """The rule-based strategy of the scripted demonstrator (all values documented)."""
 
     down_probability: float = 0.85  # chance of choosing a downward v_z in a normal step
-    back_off_force_N: float = 45.0  # above this F_z the demonstrator tends to back off
+    # Above this F_z the demonstrator tends to back off: 0.6 of the reflex's 100 N z halt
+    # (`control.reflex`), the fraction v1 used with a 75 N halt. A rule that watches the
+    # halt follows the halt; it was re-derived when the halt moved, before any measurement.
+    back_off_force_N: float = 60.0
     back_off_probability: float = 0.6  # chance of an upward v_z when F_z is high
     sweep_segment_steps: tuple[int, int] = (3, 8)  # keep a sweep direction this many steps
     rotate_probability: float = 0.5  # chance of rotating at all in a step
@@ -51,7 +54,9 @@ class Scripted:
 
     name = "scripted"
     raw_velocity = False
-    version = 1  # bump when the rules change: a collection never mixes two versions
+    # Bump when the rules change: a collection never mixes two versions.
+    # v1: back-off at 45 N (0.6 of a 75 N halt); v2: at 60 N (0.6 of the 100 N halt).
+    version = 2
 
     def __init__(self, rules: ScriptedRules = ScriptedRules()):
         self.rules = rules
