@@ -35,6 +35,15 @@ def test_training_curves_group_by_method_and_terrain():
     assert fg._curve_group("encoders") == ("encoders", "")
 
 
+def test_training_curves_show_the_trained_losses_not_the_diagnostics():
+    iql = {"step": np.arange(3), "value_loss": np.ones(3), "v_mean": np.ones(3), "actor_loss": np.ones(3)}
+    custom = {"step": np.arange(3), "my_loss": np.ones(3)}
+    rows, cols = fg.curve_panels({"policies/iql/sand/seed0": iql, "policies/iql/sand/seed1": iql,
+                                  "policies/mine/wood_blocks/seed0": custom})
+    assert rows == [("iql", "value_loss"), ("iql", "actor_loss"), ("mine", "my_loss")]
+    assert cols == ["sand", "wood_blocks"]
+
+
 def test_a_held_out_filmstrip_row_shows_its_own_policy(tmp_path):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure

@@ -19,6 +19,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -58,11 +59,11 @@ def terrain_colour(terrain: str) -> str:
     return TERRAIN_COLOURS.get(terrain) or _FALLBACK[sum(map(ord, terrain)) % len(_FALLBACK)]
 
 
-def _figure(width: float, height: float):
+def _figure(width: float, height: float, layout: str | None = "constrained"):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width, height), layout="constrained")
+    fig = Figure(figsize=(width, height), layout=layout)
     FigureCanvasAgg(fig)
     return fig
 
@@ -230,9 +231,28 @@ def _curve_group(name: str) -> tuple[str, str]:
     return name, ""
 
 
+# The losses each learner minimises: the curves a reader checks for convergence. The other
+# columns of a curve CSV (value and advantage statistics, weights, learning rate) are
+# diagnostics, read from the CSV; a CSV with none of these losses shows all its columns.
+TRAINED_LOSSES = ("bc_loss", "value_loss", "critic_loss", "actor_loss", "traj_loss", "demo_loss")
+
+
+def curve_panels(curves: dict[str, dict[str, np.ndarray]]) -> tuple[list[tuple[str, str]], list[str]]:
+    """The figure's rows, (kind, loss), and its columns, terrains, in order of appearance."""
+    rows: dict[tuple[str, str], None] = {}
+    columns: dict[str, None] = {}
+    for name, c in curves.items():
+        kind, terrain = _curve_group(name)
+        columns.setdefault(terrain)
+        logged = [col for col in c if col != "step"]
+        for loss in [col for col in logged if col in TRAINED_LOSSES] or logged:
+            rows.setdefault((kind, loss))
+    return list(rows), list(columns)
+
+
 def training_curves(results: dict, out_dir: str | Path, path: str | Path, notes: list[str] | None = None) -> Path:
-    """Small multiples: one row per (method, loss), one column per terrain; in each panel every
-    training seed's smoothed curve as a thin line (its raw values fainter)."""
+    """Small multiples: one row per (method, trained loss), one column per terrain; in each
+    panel every training seed's smoothed curve as a thin line (its raw values fainter)."""
     from matplotlib.ticker import NullFormatter
 
     curves: dict[str, dict[str, np.ndarray]] = {}
@@ -245,19 +265,22 @@ def training_curves(results: dict, out_dir: str | Path, path: str | Path, notes:
     if not curves:
         raise FigureSkipped("no readable training-curve CSV" + ("" if results["training_curves"]
                                                                  else " (results['training_curves'] is empty)"))
-    rows: dict[tuple[str, str], None] = {}
-    columns: dict[str, None] = {}
-    for name, c in curves.items():
-        kind, terrain = _curve_group(name)
-        columns.setdefault(terrain)
-        for loss in c:
-            if loss != "step":
-                rows.setdefault((kind, loss))
+    rows, columns = curve_panels(curves)
     if not rows:
         raise FigureSkipped("the training-curve CSVs have no column besides 'step'")
     order = {t: i for i, t in enumerate(_terrains(results))}
     cols = sorted(columns, key=lambda t: order.get(t, len(order)))
-    fig = _figure(2.3 * len(cols) + 1.0, 1.7 * len(rows) + 0.8)
+    # A fixed grid, not the constrained layout: its solver takes tens of seconds on a grid
+    # of this size, and the panels' sizes are known.
+    width = 2.3 * len(cols) + 1.0
+    title = textwrap.wrap(f"Training curves: one thin line per training seed (faint: as logged; solid: centred "
+                          f"moving average over {SMOOTH_FRACTION:.0%} of its points); log scale where a loss "
+                          f"spans a decade", width=max(40, int(16 * width)))
+    title_in = 0.45 + 0.17 * len(title)
+    height = 1.7 * len(rows) + 0.55 + title_in
+    fig = _figure(width, height, layout=None)
+    fig.subplots_adjust(left=0.9 / width, right=1 - 0.15 / width, bottom=0.55 / height, top=1 - title_in / height,
+                        wspace=0.35, hspace=0.45)
     axes = fig.subplots(len(rows), len(cols), squeeze=False)
     titled: set[str] = set()  # columns whose topmost drawn panel carries the terrain's name
     for i, (kind, loss) in enumerate(rows):
@@ -287,9 +310,7 @@ def training_curves(results: dict, out_dir: str | Path, path: str | Path, notes:
                 ax.set_ylabel(f"{method_label(kind) if kind in METHOD_COLOURS else kind}\n{loss}", fontsize=7)
                 labelled = True
     fig.supxlabel("training step", fontsize=8)
-    fig.suptitle(f"Training curves: one thin line per training seed (faint: as logged; solid: centred moving "
-                 f"average over {SMOOTH_FRACTION:.0%} of its points); log scale where a loss spans a decade",
-                 fontsize=9)
+    fig.suptitle("\n".join(title), fontsize=9, y=1 - 0.1 / height, va="top")
     return _save(fig, path)
 
 
