@@ -54,7 +54,7 @@ def _terrain_row(**over):
 
 
 def test_check_sim_targets_name_what_is_missed():
-    from excavrl.experiments.check_sim import targets
+    from excavrl.checks.check_sim import targets
 
     rows = {t: _terrain_row() for t in ("sand", "pea_pebbles", "marble_chips", "red_mulch",
                                         "wood_blocks", "fragmented_rocks")}
@@ -117,7 +117,7 @@ def test_check_sim_resumes_from_its_episode_log(tmp_path):
 
 
 def test_check_sim_rebuilt_from_a_complete_log_settles_no_beds(tmp_path, monkeypatch):
-    from excavrl.experiments import check_sim
+    from excavrl.checks import check_sim
 
     asked = []
     monkeypatch.setattr(check_sim, "prepare_beds", lambda terrains, workers, beds=None: asked.append(list(terrains)))
@@ -141,7 +141,7 @@ def test_check_sim_reruns_episodes_logged_with_other_physics(tmp_path):
     assert rerun["episode_return"] == rows[0]["episode_return"]
 
 
-def test_check_sim_reruns_the_scripted_episodes_of_another_demonstrator_version(tmp_path, monkeypatch):
+def test_check_sim_reruns_the_scriptedepisodes_of_another_demonstrator_version(tmp_path, monkeypatch):
     from excavrl.policies.baselines import Scripted
 
     out = tmp_path / "check.json"
@@ -157,7 +157,7 @@ def test_check_sim_reruns_the_scripted_episodes_of_another_demonstrator_version(
 
 
 def test_random_episodes_leave_the_terrains_force_statistics_alone():
-    from excavrl.experiments.check_sim import terrain_row
+    from excavrl.checks.check_sim import terrain_row
 
     def ep(policy, force, fixed=False, unstable=False):
         return {"policy": policy, "max_contact_force_N": force, "fixed": fixed, "unstable": unstable,
@@ -173,7 +173,7 @@ def test_random_episodes_leave_the_terrains_force_statistics_alone():
 
 
 def test_check_sim_intervals_bracket_their_means():
-    from excavrl.experiments.check_sim import terrain_row
+    from excavrl.checks.check_sim import terrain_row
 
     def ep(policy, steps, jammed, force):
         return {"policy": policy, "steps": steps, "jammed": jammed, "success": not jammed, "episode_return": -steps,
@@ -242,7 +242,7 @@ def test_bench_beds_settles_a_strip_and_measures_whether_it_stays_still(tmp_path
 def test_reproduce_on_a_full_disk_says_what_to_do(tmp_path, monkeypatch):
     import errno
 
-    from excavrl.experiments.reproduce import Pipeline
+    from excavrl.pipeline.reproduce import Pipeline
 
     def full(self):
         raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "evaluate" / "trials.jsonl"))

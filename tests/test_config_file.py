@@ -8,8 +8,15 @@ import pytest
 from typer.testing import CliRunner
 
 from excavrl.cli import app
-from excavrl.experiments.config_file import PRESETS_DIR, TERRAINS_ENV, load_config, parse_override, preset_path
-from excavrl.experiments.reproduce import PRESETS
+from excavrl.pipeline.config import (
+    PRESETS_DIR,
+    TERRAINS_ENV,
+    load_config,
+    parse_override,
+    preset,
+    preset_names,
+    preset_path,
+)
 from excavrl.terrains import catalog, get_terrain
 
 GRAVEL = """
@@ -47,9 +54,9 @@ def clean_registry(monkeypatch):
 
 
 def test_every_preset_is_a_shipped_file():
-    assert {p.stem for p in PRESETS_DIR.glob("*.toml")} == set(PRESETS) >= {"tiny", "quick", "standard", "paper"}
-    for name, cfg in PRESETS.items():
-        assert load_config(preset_path(name)) == cfg and cfg.preset == name
+    assert {p.stem for p in PRESETS_DIR.glob("*.toml")} == set(preset_names()) >= {"tiny", "quick", "standard", "paper"}
+    for name in preset_names():
+        assert load_config(preset_path(name)) == preset(name) and preset(name).preset == name
 
 
 def test_overrides_take_toml_values_and_unknown_keys_are_named(tmp_path):
@@ -57,7 +64,7 @@ def test_overrides_take_toml_values_and_unknown_keys_are_named(tmp_path):
     assert parse_override('held_out_terrains=["red_mulch"]') == ("held_out_terrains", ["red_mulch"])
     assert parse_override("preset=my_study") == ("preset", "my_study")
     cfg = load_config(preset_path("quick"), ["eval_trials=20", "preset=my_study"])
-    assert cfg.eval_trials == 20 and cfg.preset == "my_study" and cfg.iql_steps == PRESETS["quick"].iql_steps
+    assert cfg.eval_trials == 20 and cfg.preset == "my_study" and cfg.iql_steps == preset("quick").iql_steps
     with pytest.raises(ValueError, match="unknown key.*eval_trial.*valid keys"):
         load_config(preset_path("quick"), ["eval_trial=20"])
     with pytest.raises(ValueError, match="KEY=VALUE"):

@@ -5,10 +5,10 @@ import json
 import pytest
 from typer.testing import CliRunner
 
+from excavrl.checks.demonstrators import paired_verdict
 from excavrl.cli import app
 from excavrl.data.collect import make_source_policy
 from excavrl.data.recording import record_episode
-from excavrl.experiments.demonstrators import paired_verdict
 from excavrl.runtime.parallel import env_for
 from excavrl.runtime.seeds import TELEOP_SEED_BASE
 

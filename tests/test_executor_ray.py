@@ -114,12 +114,13 @@ def _fingerprint(out):
 def test_the_tiny_pipeline_gives_the_same_weights_and_trials_on_the_local_pool_and_on_ray(cluster, tmp_path):
     import torch
 
-    from excavrl.experiments.reproduce import PRESETS, Pipeline
+    from excavrl.pipeline.config import preset
+    from excavrl.pipeline.reproduce import Pipeline
 
     torch.set_num_threads(1)  # the encoders train in the driver: the same threads for both runs
     # The tiny preset on sand alone, without filmstrips and ablations: every kind of stage that
     # runs tasks, in a third of the time (wood blocks' episodes and the rendering are the slow part).
-    cfg = dataclasses.replace(PRESETS["tiny"], held_out_terrains=(), filmstrips=False, ablations=())
+    cfg = dataclasses.replace(preset("tiny"), held_out_terrains=(), filmstrips=False, ablations=())
     runs = {}
     for name, executor in (("local", LocalExecutor()), ("ray", RayExecutor())):
         with use_executor(executor):
@@ -132,7 +133,7 @@ def test_the_tiny_pipeline_gives_the_same_weights_and_trials_on_the_local_pool_a
     assert ray_weights == local_weights
     assert ray_cells == local_cells and local_cells["sand"]["iql_finetuned"]["n"] == 1
     # Every stage's record times its tasks: the cost model at the run's own worker count gives back its time.
-    from excavrl.experiments.plan import plan_run
+    from excavrl.pipeline.plan import plan_run
 
     plan = plan_run(tmp_path / "ray", (2,), "wall")
     # 9 cells of one trial: the plunge, the fixed action, 2 demonstrators, BC, IQL, fine-tuned IQL, general x 2

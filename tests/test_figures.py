@@ -2,8 +2,8 @@
 filmstrips labelled by the policy each row shows."""
 import numpy as np
 
-from excavrl.experiments import figures as fg
-from excavrl.experiments.stats import jamming_free_rate
+from excavrl.report import figures as fg
+from excavrl.report.stats import jamming_free_rate
 
 
 def test_variance_shares_keep_the_digits_that_matter():

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from excavrl.experiments.fixed_action import candidate_grid, search, search_seeds
+from excavrl.pipeline.fixed_action import candidate_grid, search, search_seeds
 from excavrl.policies.baselines import FixedAction
 from excavrl.primitives import action_to_params
 from excavrl.runtime.seeds import EVAL_SEED_BASE

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from excavrl.learning.bench import ReferenceIQL, StackedIQL, update_flops
+from excavrl.checks.bench_train import ReferenceIQL, StackedIQL, update_flops
 from excavrl.learning.iql import (
     ActorLRGuard,
     Batch,
@@ -261,7 +261,7 @@ def test_flop_count_of_reference_exceeds_agent_by_one_target_pass():
 
 
 def test_matmul_list_counts_the_agent_update_and_scales_with_stacked_agents():
-    from excavrl.learning.bench import update_matmuls
+    from excavrl.checks.bench_train import update_matmuls
 
     one = update_matmuls("agent")
     # forward of one 2 x 256 MLP with a 22-wide input, batch 256: three matmuls
@@ -272,7 +272,7 @@ def test_matmul_list_counts_the_agent_update_and_scales_with_stacked_agents():
 
 
 def test_matmul_ceiling_and_parallel_jobs_measure_positive_rates():
-    from excavrl.learning.bench import matmul_ceiling, parallel_jobs
+    from excavrl.checks.bench_train import matmul_ceiling, parallel_jobs
 
     assert matmul_ceiling(1, windows=1, updates=5) > 0
     rates = parallel_jobs(2, agents=1, seconds=0.3)
@@ -347,7 +347,7 @@ def test_iql_recovers_the_better_action_where_bc_copies_the_average():
 
 
 def test_bench_train_returns_rates_and_flops_without_printing(capsys):
-    from excavrl.learning.bench import bench_train, summary_rows
+    from excavrl.checks.bench_train import bench_train, summary_rows
 
     r = bench_train(threads=1, updates=20, repeats=1, stacked=(2,), compile=False,
                     only=("eager", "agent_fused_adam", "stacked_2"), processes=0)

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from excavrl.experiments.plan import plan_run, schedule, stage_costs
+from excavrl.pipeline.plan import plan_run, schedule, stage_costs
 
 
 def test_schedule_starts_tasks_in_order_on_the_first_free_worker():

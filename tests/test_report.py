@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from excavrl.experiments import figures as fg
-from excavrl.experiments.report import (
+from excavrl.report import figures as fg
+from excavrl.report.report import (
     FAILS,
     HOLDS,
     INCONCLUSIVE,
@@ -30,7 +30,7 @@ from excavrl.experiments.report import (
     validate_results,
     write_report,
 )
-from excavrl.experiments.stats import (
+from excavrl.report.stats import (
     all_cell_stats,
     bootstrap_ci,
     cell_stats,
@@ -39,7 +39,7 @@ from excavrl.experiments.stats import (
     jamming_free_rate,
     paired_difference,
 )
-from excavrl.experiments.tables import table2
+from excavrl.report.tables import table2
 
 TRAINING = ["sand", "pea_pebbles", "marble_chips", "red_mulch", "wood_blocks"]
 HELD_OUT = ["fragmented_rocks"]
@@ -560,7 +560,7 @@ def test_no_results_file_and_bad_json(tmp_path):
 
 
 def test_wall_time_total_counts_each_stage_once_and_shows_steal():
-    from excavrl.experiments.report import _wall_rows
+    from excavrl.report.report import _wall_rows
 
     results = {"wall_time_s": {"data": 10.0, "train": 20.0, "total_before_report": 31.0, "total": 35.0},
                "cpu_share_by_stage": {"data": {"steal_fraction": 0.25}, "train": None}, "peak_rss_MB": None}
@@ -579,7 +579,7 @@ def test_wall_time_total_counts_each_stage_once_and_shows_steal():
 
 
 def test_ablations_get_their_own_table_with_paired_differences():
-    from excavrl.experiments.tables import table4
+    from excavrl.report.tables import table4
 
     results = make_results()
     assert table4(results, all_cell_stats(results["cells"], n_boot=N_BOOT)) is None
@@ -594,7 +594,7 @@ def test_ablations_get_their_own_table_with_paired_differences():
 
 
 def test_the_header_says_which_beds_the_evaluations_ran_on(tmp_path):
-    from excavrl.experiments.report import beds_summary
+    from excavrl.report.report import beds_summary
 
     assert "not recorded" in beds_summary(make_results())
     results = make_results()

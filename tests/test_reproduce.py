@@ -6,11 +6,12 @@ from pathlib import Path
 
 import pytest
 
-from excavrl.experiments.reproduce import PRESETS, Pipeline, ReproduceConfig
+from excavrl.pipeline.config import ReproduceConfig, preset
+from excavrl.pipeline.reproduce import Pipeline
 
 
 def _pipe(tmp_path, log):
-    return Pipeline(PRESETS["tiny"], tmp_path, workers=1, log=log.append)
+    return Pipeline(preset("tiny"), tmp_path, workers=1, log=log.append)
 
 
 def test_stage_runs_once_per_input_hash_and_clears_other_outputs(tmp_path):
@@ -32,8 +33,8 @@ def test_stage_runs_once_per_input_hash_and_clears_other_outputs(tmp_path):
 
 
 def test_a_stage_computed_by_other_code_runs_again_unless_kept(tmp_path, monkeypatch):
-    from excavrl.experiments import reproduce
-    from excavrl.experiments.report import code_summary
+    from excavrl.pipeline import reproduce
+    from excavrl.report.report import code_summary
 
     log, calls = [], []
 
@@ -49,7 +50,7 @@ def test_a_stage_computed_by_other_code_runs_again_unless_kept(tmp_path, monkeyp
     monkeypatch.setattr(reproduce, "code_version", lambda: other)
     _pipe(tmp_path, log)._stage("demo", {"a": 1}, fn)
     assert len(calls) == 2  # other code: computed again
-    kept = Pipeline(PRESETS["tiny"], tmp_path, workers=1, log=log.append, reuse_other_code=True)
+    kept = Pipeline(preset("tiny"), tmp_path, workers=1, log=log.append, reuse_other_code=True)
     monkeypatch.setattr(reproduce, "code_version", lambda: mine)
     kept._stage("demo", {"a": 1}, fn)
     kept._stage("demo", {"a": 1}, fn)  # recorded without the code pin: the first runs, the second keeps it
@@ -84,7 +85,7 @@ def test_a_stage_that_keeps_an_interrupted_runs_work_says_it_resumed(tmp_path):
 
 
 def test_a_run_folder_of_another_preset_is_refused_untouched(tmp_path):
-    held = json.dumps({"config": PRESETS["quick"].to_dict(), "versions": {}})
+    held = json.dumps({"config": preset("quick").to_dict(), "versions": {}})
     (tmp_path / "config.json").write_text(held)
     (tmp_path / "stages").mkdir()
     (tmp_path / "stages" / "data.json").write_text("{}")
@@ -159,7 +160,7 @@ def test_tiny_pipeline_end_to_end_resumes_after_an_interruption(tmp_path):
 
 
 def test_evaluate_cells_returns_each_cells_trials_in_seed_order(monkeypatch):
-    from excavrl.experiments import evaluate as ev
+    from excavrl.pipeline import evaluate as ev
 
     ran = []
 
@@ -180,7 +181,7 @@ def test_evaluate_cells_returns_each_cells_trials_in_seed_order(monkeypatch):
 
 
 def test_evaluate_cells_with_a_log_runs_only_the_trials_it_lacks(monkeypatch, tmp_path):
-    from excavrl.experiments import evaluate as ev
+    from excavrl.pipeline import evaluate as ev
 
     ran = []
 
@@ -209,7 +210,7 @@ def test_another_held_out_terrain_reruns_finetuning_but_not_the_encoders_or_poli
 
     import excavrl.data.collect as collect
     import excavrl.learning as learning
-    from excavrl.experiments import reproduce
+    from excavrl.pipeline import reproduce
 
     # The stages' work stubbed out: only which stages run is under test.
     monkeypatch.setattr(collect, "collect", lambda reqs, folder, workers: {})
@@ -219,7 +220,7 @@ def test_another_held_out_terrain_reruns_finetuning_but_not_the_encoders_or_poli
 
     def skipped(held_out):
         log = []
-        pipe = Pipeline(dataclasses.replace(PRESETS["tiny"], held_out_terrains=held_out), tmp_path, workers=1,
+        pipe = Pipeline(dataclasses.replace(preset("tiny"), held_out_terrains=held_out), tmp_path, workers=1,
                         log=log.append)
         pipe.data(), pipe.encoders(), pipe.policies(), pipe.finetune()
         return {m.split(":")[0].removeprefix("stage ") for m in log if "up to date" in m}
@@ -232,9 +233,9 @@ def test_another_held_out_terrain_reruns_finetuning_but_not_the_encoders_or_poli
 def test_the_ablations_stage_trains_each_variant_for_every_seed(tmp_path, monkeypatch):
     import dataclasses
 
-    from excavrl.experiments import reproduce
+    from excavrl.pipeline import reproduce
 
-    cfg = dataclasses.replace(PRESETS["tiny"], training_terrains=("sand", "wood_blocks"), held_out_terrains=(),
+    cfg = dataclasses.replace(preset("tiny"), training_terrains=("sand", "wood_blocks"), held_out_terrains=(),
                               train_seeds=(0, 1), ablations=("iql_no_encoders", "general_unjammed_scale"))
     jobs = []
     monkeypatch.setattr(reproduce, "run_tasks", lambda fn, tasks, *a, **k: jobs.extend(tasks) or [])
@@ -254,30 +255,30 @@ def test_the_ablations_stage_trains_each_variant_for_every_seed(tmp_path, monkey
 
 
 def test_a_finished_finetuning_job_is_kept_and_a_changed_one_runs_again(tmp_path):
-    from excavrl.experiments.reproduce import _finetune_record, _FinetuneJob, _run_finetune_job
+    from excavrl.pipeline.jobs import FinetuneJob, finetune_record, run_finetune_job
     from excavrl.runtime.files import write_json_atomic
 
     def job(out, rounds):
-        return _FinetuneJob(str(out), {("sand", "scripted"): {2, 1}}, "iql", str(out / "policies/iql/sand/seed0"),
+        return FinetuneJob(str(out), {("sand", "scripted"): {2, 1}}, "iql", str(out / "policies/iql/sand/seed0"),
                             "sand", ("sand",), False, str(out / "finetune/iql_finetuned/sand/seed0"), 0, rounds, 1)
 
     done = job(tmp_path, 3)
-    write_json_atomic(tmp_path / "finetune/iql_finetuned/sand/seed0/done.json", {"job": _finetune_record(done)})
-    assert "done before, kept" in _run_finetune_job(done)
+    write_json_atomic(tmp_path / "finetune/iql_finetuned/sand/seed0/done.json", {"job": finetune_record(done)})
+    assert "done before, kept" in run_finetune_job(done)
     moved = tmp_path / "moved"
     moved.mkdir()
     (tmp_path / "finetune").rename(moved / "finetune")
-    assert "done before, kept" in _run_finetune_job(job(moved, 3))  # paths are recorded relative to the run
+    assert "done before, kept" in run_finetune_job(job(moved, 3))  # paths are recorded relative to the run
     with pytest.raises(Exception, match="seed0"):  # 4 rounds: not the job that finished; it loads its source
-        _run_finetune_job(job(moved, 4))
+        run_finetune_job(job(moved, 4))
     assert not (moved / "finetune/iql_finetuned/sand/seed0/done.json").exists()
 
 
 def test_checkpoint_spec_keys_trials_to_the_weights(tmp_path):
     import torch
 
-    from excavrl.experiments.evaluate import checkpoint_spec
     from excavrl.learning.checkpoint import CheckpointError, save_run_checkpoint, step_dir
+    from excavrl.pipeline.policies import checkpoint_spec
 
     with pytest.raises(CheckpointError, match="no checkpoint here"):
         checkpoint_spec(tmp_path, None)
@@ -290,7 +291,7 @@ def test_checkpoint_spec_keys_trials_to_the_weights(tmp_path):
 
 
 def test_evaluate_cells_starts_the_first_trials_of_every_cell_before_the_rest(monkeypatch):
-    from excavrl.experiments import evaluate as ev
+    from excavrl.pipeline import evaluate as ev
 
     ran = []
 
@@ -314,11 +315,12 @@ def test_summarize_evaluation_places_logged_trials_in_their_cells_while_a_run_ev
     from typer.testing import CliRunner
 
     from excavrl.cli import app
-    from excavrl.experiments.evaluate import _trial_key, checkpoint_spec, eval_seeds
-    from excavrl.experiments.reproduce import summarize_evaluation
     from excavrl.learning.checkpoint import save_run_checkpoint
+    from excavrl.pipeline.evaluate import eval_seeds, trial_key
+    from excavrl.pipeline.policies import checkpoint_spec
+    from excavrl.pipeline.reproduce import summarize_evaluation
 
-    cfg = dataclasses.replace(PRESETS["tiny"], eval_trials=2)
+    cfg = dataclasses.replace(preset("tiny"), eval_trials=2)
     (tmp_path / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "versions": {}}))
     iql = tmp_path / "policies" / "iql" / "sand" / "seed0"
     save_run_checkpoint(iql, 1, {"w": torch.zeros(2)}, {"algo": "iql"})
@@ -329,7 +331,7 @@ def test_summarize_evaluation_places_logged_trials_in_their_cells_while_a_run_ev
     s0, s1 = eval_seeds(2)
 
     def trial(terrain, spec, seed, ret):
-        return {"task_key": _trial_key((terrain, spec, seed)), "terrain": terrain, "seed": seed, "train_seed": None,
+        return {"task_key": trial_key((terrain, spec, seed)), "terrain": terrain, "seed": seed, "train_seed": None,
                 "return": ret, "success": True, "jammed": False, "steps": 10, "duration_s": 1.0,
                 "mean_contact_force_N": 5.0, "max_contact_force_N": 9.0, "unstable": False}
 

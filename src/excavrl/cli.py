@@ -19,7 +19,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from .data.episodes import DEMO_SOURCES
-from .experiments.reproduce import PRESETS
+from .pipeline.config import preset_names
 from .policies.baselines import POLICIES
 from .runtime.executor import EXECUTORS
 
@@ -32,7 +32,7 @@ def _choices(name: str, values) -> type[Enum]:
 PolicyName = _choices("PolicyName", POLICIES)
 Source = _choices("Source", (*DEMO_SOURCES, "both"))
 Algo = _choices("Algo", ("iql", "bc"))
-Preset = _choices("Preset", PRESETS)
+Preset = _choices("Preset", preset_names())
 CollectPreset = _choices("CollectPreset", ("paper",))
 ExecutorKind = _choices("ExecutorKind", EXECUTORS)
 
@@ -136,7 +136,7 @@ def terrains(
     if spec is not None:
         import tomllib
 
-        from .experiments.config_file import register_user_terrains
+        from .pipeline.config import register_user_terrains
 
         path = Path(spec)
         try:
@@ -182,7 +182,7 @@ def check_sim_cmd(
              "before and after, with 95% intervals.")] = None,
 ) -> None:
     """Measure the testbed's phenomena and stability per terrain."""
-    from .experiments.check_sim import check_sim
+    from .checks.check_sim import check_sim
     from .runtime.parallel import default_workers
 
     if episodes < 1 or random_episodes < 0:
@@ -253,8 +253,8 @@ def bench_sim_cmd(
         help="Override a scene field, FIELD=VALUE (repeatable), e.g. --scene timestep_s=0.001.")] = None,
 ) -> None:
     """Real-time factor per terrain on one core, time split and peak memory."""
-    from .experiments.bench_beds import parse_overrides
-    from .experiments.bench_sim import bench_sim
+    from .checks.bench_beds import parse_overrides
+    from .checks.bench_sim import bench_sim
 
     if workers < 1:
         _fail(ValueError(f"--workers {workers}: give 1 or more."))
@@ -302,7 +302,7 @@ def bench_beds_cmd(
     json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
 ) -> None:
     """Settling cost per bed, and whether a settled bed stays at rest under the episode physics."""
-    from .experiments.bench_beds import bench_beds, parse_overrides
+    from .checks.bench_beds import bench_beds, parse_overrides
 
     if not still_seconds > 0:
         _fail(ValueError(f"--still-seconds={still_seconds} is invalid: it must be > 0."))
@@ -335,7 +335,7 @@ def render(
     frames: Annotated[int, typer.Option(help="Frames in a .png filmstrip.")] = 6,
 ) -> None:
     """Render one penetration."""
-    from .experiments.render import render_episode
+    from .policies.render import render_episode
 
     if steps < 0 or frames < 1:
         _fail(ValueError("--steps must be >= 0 and --frames >= 1."))
@@ -549,7 +549,7 @@ def data_compare_sources(
     json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
 ) -> None:
     """Scripted and simulated teleop demonstrators on the same beds: paired return difference."""
-    from .experiments.demonstrators import compare_sources
+    from .checks.demonstrators import compare_sources
     from .runtime.parallel import default_workers
 
     try:
@@ -582,7 +582,7 @@ def reproduce(
         help="Output folder (resumes a run of the same config). Default: runs/<preset>.")] = None,
     config: Annotated[str | None, typer.Option(
         help="A TOML config file instead of --preset: ReproduceConfig's fields, and user terrains as "
-             "[terrains.<id>] tables (start from a shipped preset: src/excavrl/experiments/presets/).")] = None,
+             "[terrains.<id>] tables (start from a shipped preset: src/excavrl/pipeline/presets/).")] = None,
     set_: Annotated[list[str] | None, typer.Option(
         "--set", help="Override one field of the preset or config, KEY=VALUE in TOML syntax (repeatable), "
                       "e.g. --set eval_trials=20.")] = None,
@@ -601,8 +601,8 @@ def reproduce(
     = False,
 ) -> None:
     """Reproduce the paper in simulation: datasets, encoders, BC/IQL, fine-tuning, evaluation, report."""
-    from .experiments.config_file import load_config, preset_path
-    from .experiments.reproduce import Pipeline
+    from .pipeline.config import load_config, preset_path
+    from .pipeline.reproduce import Pipeline
     from .runtime.parallel import default_workers
 
     preset = preset.value
@@ -644,7 +644,7 @@ def reproduce(
 
 def _print_summary(out: str) -> None:
     """`reproduce --summarize`: the evaluation so far as a table, written to <out>/evaluation_summary.json too."""
-    from .experiments.reproduce import summarize_evaluation
+    from .pipeline.reproduce import summarize_evaluation
     from .runtime.files import write_json_atomic
 
     try:
@@ -668,7 +668,7 @@ def _print_summary(out: str) -> None:
 
 def _print_plan(out: str, workers: int) -> None:
     """`reproduce --plan`: the predicted wall times as a table, written to <out>/plan.json too."""
-    from .experiments.plan import DEFAULT_WORKERS, plan_run
+    from .pipeline.plan import DEFAULT_WORKERS, plan_run
     from .runtime.files import write_json_atomic
 
     counts = tuple(sorted(set(DEFAULT_WORKERS) | ({workers} if workers > 0 else set())))
@@ -789,9 +789,9 @@ def finetune(
     from .data.collect import CollectionRequest
     from .data.collect import collect as run_collect
     from .data.store import staged_episodes
-    from .experiments.reproduce import online_collector
     from .learning import FinetuneConfig, load_agent
     from .learning import finetune as run_finetune
+    from .pipeline.jobs import online_collector
 
     _existing(policy, "--policy", "Give an IQL run or checkpoint folder (from `excavrl train --algo iql`).")
     try:
@@ -827,9 +827,9 @@ def evaluate(
 ) -> None:
     """Evaluate a policy on the testbed: return, success, jams, duration, contact force."""
     from .data.store import staged_episodes
-    from .experiments.evaluate import checkpoint_spec, eval_seeds
-    from .experiments.evaluate import evaluate as run_evaluate
-    from .experiments.stats import cell_stats
+    from .pipeline.evaluate import checkpoint_spec, eval_seeds
+    from .pipeline.evaluate import evaluate as run_evaluate
+    from .report.stats import cell_stats
     from .runtime.files import write_json_atomic
     from .runtime.parallel import default_workers
     from .runtime.provenance import versions
@@ -877,7 +877,7 @@ def bench_train_cmd(
     json_path: Annotated[str | None, typer.Option("--json", help="Write the report here.")] = None,
 ) -> None:
     """IQL gradient updates per second (batch 256) and GFLOP/s against the host's measured matmul peak."""
-    from .learning.bench import bench_train, summary_rows
+    from .checks.bench_train import bench_train, summary_rows
 
     report = bench_train(threads=threads)
     table = Table(title=f"bench train ({threads} threads, batch 256; matmul peak "

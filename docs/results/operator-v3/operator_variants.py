@@ -21,7 +21,7 @@ import gymnasium as gym
 import numpy as np
 
 import excavrl  # noqa: F401  (registers the env)
-from excavrl.experiments.evaluate import trial_metrics
+from excavrl.pipeline.evaluate import trial_metrics
 from excavrl.policies.operator import OperatorModel, SimulatedOperator
 from excavrl.policies.rollout import run_episode
 

@@ -25,9 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
-from excavrl.experiments.evaluate import _trial_key, checkpoint_spec, eval_seeds, evaluate_cells
-from excavrl.experiments.reproduce import Pipeline, _run_train_job, preset
-from excavrl.experiments.stats import cell_stats, paired_difference
+from excavrl.pipeline.config import preset
+from excavrl.pipeline.evaluate import eval_seeds, evaluate_cells, trial_key
+from excavrl.pipeline.jobs import run_train_job
+from excavrl.pipeline.policies import checkpoint_spec
+from excavrl.pipeline.reproduce import Pipeline
+from excavrl.report.stats import cell_stats, paired_difference
 from excavrl.runtime.episode_log import read_log
 from excavrl.runtime.parallel import run_tasks
 from excavrl.runtime.provenance import versions, write_json_atomic
@@ -74,7 +77,7 @@ def cell_trials(logged: dict[str, dict], cell: tuple, trials: int) -> list[dict]
     evaluation seeds, in seed order, each marked with its training seed."""
     terrain, spec, train_seed = cell
     return [{**logged[key], "train_seed": train_seed} for seed in eval_seeds(trials)
-            if (key := _trial_key((terrain, spec, seed))) in logged]
+            if (key := trial_key((terrain, spec, seed))) in logged]
 
 
 def arguments(doc: str) -> argparse.ArgumentParser:
@@ -99,7 +102,7 @@ def open_run(args, cfg=None) -> tuple[Path, Pipeline, dict[str, list[float]]]:
     pipe.data()
     pipe.encoders()
     c = pipe.cfg
-    return out, pipe, {t: pipe._z_demo(t) for t in c.training_terrains + c.held_out_terrains}
+    return out, pipe, {t: pipe.z_demo(t) for t in c.training_terrains + c.held_out_terrains}
 
 
 def main() -> None:
@@ -109,14 +112,14 @@ def main() -> None:
     jobs = [(m, t, s) for m in METHODS for s in c.train_seeds for t in c.training_terrains]
     tasks = [pipe.train_task(m, t, s) for m, t, s in jobs]
     if not args.summarize:
-        run_tasks(_run_train_job, tasks, args.workers, "IQL and BC per terrain", on_result=print,
+        run_tasks(run_train_job, tasks, args.workers, "IQL and BC per terrain", on_result=print,
                   start_method="forkserver")
 
     cells = {}
     for t in c.training_terrains:
         for m in METHODS:
             for s in c.train_seeds:
-                cells[(t, m, s)] = (t, checkpoint_spec(pipe._policy_dir(m, t, s), z_demo[t]), s)
+                cells[(t, m, s)] = (t, checkpoint_spec(pipe.policy_dir(m, t, s), z_demo[t]), s)
     # A few trials first, then the rest: a run cut short leaves every cell with some trials.
     if args.summarize:
         logged = logged_trials(out / "trials.jsonl")

@@ -38,10 +38,11 @@ from pathlib import Path
 
 from offline import TABLE_HEADER, arguments, cell_trials, demo_stats, logged_trials, open_run, paired_row, table_row
 
-from excavrl.experiments.evaluate import checkpoint_spec, eval_seeds, evaluate_cells
-from excavrl.experiments.reproduce import _run_finetune_job, _run_train_job
-from excavrl.experiments.stats import cell_stats, paired_difference
 from excavrl.learning.checkpoint import latest_checkpoint
+from excavrl.pipeline.evaluate import eval_seeds, evaluate_cells
+from excavrl.pipeline.jobs import run_finetune_job, run_train_job
+from excavrl.pipeline.policies import checkpoint_spec
+from excavrl.report.stats import cell_stats, paired_difference
 from excavrl.runtime.parallel import run_tasks
 from excavrl.runtime.provenance import versions, write_json_atomic
 
@@ -57,7 +58,7 @@ def main() -> None:
     all_terrains = c.training_terrains + c.held_out_terrains
 
     def folder(method: str, terrain: str, seed: int) -> Path:
-        return pipe._policy_dir(method, None if method == "general" else terrain, seed)
+        return pipe.policy_dir(method, None if method == "general" else terrain, seed)
 
     def cells(method: str, terrains) -> dict:
         return {(t, method, s): (t, checkpoint_spec(folder(method, t, s), z[t]), s)
@@ -77,14 +78,14 @@ def main() -> None:
     def finetune(kind: str, terrains) -> None:
         jobs = [(t, s) for s in c.train_seeds for t in terrains]
         tasks = [pipe.finetune_task(kind, t, s) for t, s in jobs]
-        run_tasks(_run_finetune_job, tasks, args.workers, f"fine-tune {kind}", on_result=print,
+        run_tasks(run_finetune_job, tasks, args.workers, f"fine-tune {kind}", on_result=print,
                   start_method="forkserver")
 
     phases = set() if args.summarize else {int(p) for p in args.phases.split(",")}
     first = min(3, args.trials)
     if 1 in phases:
         tasks = [pipe.train_task("general", None, s) for s in c.train_seeds]
-        run_tasks(_run_train_job, tasks, args.workers, "general IQL", on_result=print, start_method="forkserver")
+        run_tasks(run_train_job, tasks, args.workers, "general IQL", on_result=print, start_method="forkserver")
         evaluate("general", c.held_out_terrains, args.trials)
     if 2 in phases:
         finetune("iql", c.training_terrains)

@@ -29,11 +29,12 @@ from pathlib import Path
 
 from offline import TABLE_HEADER, arguments, cell_trials, logged_trials, open_run, paired_row, table_row
 
-from excavrl.experiments.evaluate import checkpoint_spec, eval_seeds, evaluate_cells
-from excavrl.experiments.reproduce import _run_train_job
-from excavrl.experiments.stats import cell_stats, paired_difference
 from excavrl.learning.checkpoint import latest_checkpoint
 from excavrl.learning.iql import dataset_reward_scale
+from excavrl.pipeline.evaluate import eval_seeds, evaluate_cells
+from excavrl.pipeline.jobs import run_train_job
+from excavrl.pipeline.policies import checkpoint_spec
+from excavrl.report.stats import cell_stats, paired_difference
 from excavrl.runtime.parallel import run_tasks
 from excavrl.runtime.provenance import versions, write_json_atomic
 
@@ -74,7 +75,7 @@ def main() -> None:
         kind, terrain, scaling, _ = VARIANTS[v]
         tasks = [dataclasses.replace(job, dest=str(folder(v, s)), settings={**job.settings, "reward_scaling": scaling})
                  for s in c.train_seeds if (job := pipe.train_task(kind, terrain, s))]
-        run_tasks(_run_train_job, tasks, args.workers, f"{v}: train", on_result=print, start_method="forkserver")
+        run_tasks(run_train_job, tasks, args.workers, f"{v}: train", on_result=print, start_method="forkserver")
         for trials in dict.fromkeys((min(3, args.trials), args.trials)):
             evaluate_cells(cells(v), eval_seeds(trials), args.workers, f"{v}: {trials} trials", log=log)
 

@@ -13,19 +13,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from excavrl.experiments.evaluate import eval_seeds
-from excavrl.experiments.reproduce import PRESETS, _episodes_of, online_collector
 from excavrl.learning import FinetuneConfig, finetune, load_agent, load_policy
+from excavrl.pipeline.config import preset
+from excavrl.pipeline.evaluate import eval_seeds
+from excavrl.pipeline.jobs import episodes_of, online_collector
 from excavrl.policies.rollout import run_episode
 from excavrl.runtime.parallel import env_for
 
 
 def main(run: Path, terrain: str = "sand") -> None:
     torch.set_num_threads(1)
-    cfg = PRESETS["standard"]
+    cfg = preset("standard")
     seeds = {(terrain, "scripted"): set(range(cfg.scripted_episodes)),
              (terrain, "teleop"): set(range(1_000_000, 1_000_000 + cfg.teleop_episodes))}
-    offline = _episodes_of(run, seeds, terrain)
+    offline = episodes_of(run, seeds, terrain)
     source = run / "policies" / "iql" / terrain / "seed0"
     env = env_for(terrain)
 

@@ -3,11 +3,9 @@
 Data flow: `list[Episode]` -> `train_encoders` (two LSTM VAEs, then frozen) ->
 `train_iql` / `train_bc` on s = (c_t, z_t, z_demo) -> checkpoints -> `load_policy`
 (a policy the environment runs) -> `finetune` (online IQL with an env-rollout callable).
-`bench_train` measures the IQL update rate.
 """
 
 from .bc import BCAgent, BCConfig
-from .bench import bench_train
 from .checkpoint import CheckpointError
 from .encoders import ContextEncoders, EncoderConfig, TrajectoryEncoderState
 from .iql import IQLAgent, IQLConfig
@@ -24,10 +22,11 @@ from .train import (
     train_bc,
     train_encoders,
     train_iql,
+    z_demo_for,
 )
 
 __all__ = [
     "BCAgent", "BCConfig", "CheckpointError", "ContextEncoders", "EncoderConfig", "FinetuneConfig", "FinetuneResult",
-    "IQLAgent", "IQLConfig", "Normalizer", "Policy", "TrainingDiverged", "TrajectoryEncoderState", "bench_train",
-    "finetune", "load_agent", "load_encoders", "load_policy", "train_bc", "train_encoders", "train_iql",
+    "IQLAgent", "IQLConfig", "Normalizer", "Policy", "TrainingDiverged", "TrajectoryEncoderState", "finetune",
+    "load_agent", "load_encoders", "load_policy", "train_bc", "train_encoders", "train_iql", "z_demo_for",
 ]

@@ -544,27 +544,43 @@ class Policy:
         return a[0].numpy().astype(np.float32)
 
 
+def z_demo_for(encoders: ContextEncoders | None, meta: dict, terrain: str | None = None,
+               demos: Sequence[Episode] | None = None) -> np.ndarray | None:
+    """The z_demo a checkpoint's policy runs with on `terrain` (the one answer: evaluation, the
+    pipeline and `load_policy` all ask here), first that applies: none without encoders; the
+    product over the first `max_demos` of `demos` (scripted episodes of the terrain: the
+    test-time protocol, and the only way on a terrain the policy has not seen); the one
+    recorded for `terrain` at training time (`meta["z_demo_by_terrain"]`); the recorded one
+    when the checkpoint knows a single terrain."""
+    if encoders is None:
+        return None
+    if demos:
+        return encoders.z_demo(list(demos)[: encoders.cfg.max_demos])
+    table = recorded_z_demos(meta)
+    if terrain is None and len(table) == 1:
+        terrain = next(iter(table))
+    if terrain not in table:
+        raise ValueError(f"The policy {meta.get('path', '')} has no recorded z_demo for terrain={terrain!r}; "
+                         f"recorded: {', '.join(sorted(table)) or 'none'}. Give scripted demos of the terrain: "
+                         f"`excavrl collect --terrain {terrain} --source scripted --episodes 10` collects them.")
+    return np.asarray(table[terrain], np.float32)
+
+
+def recorded_z_demos(meta: dict) -> dict[str, list[float]]:
+    """{terrain: z_demo} as a checkpoint recorded them at training time."""
+    return {t: v["z_demo"] for t, v in (meta.get("z_demo_by_terrain") or {}).items() if v.get("z_demo")}
+
+
 def load_policy(path: str | Path, terrain: str | None = None, demos: Sequence[Episode] | None = None,
                 z_demo: np.ndarray | None = None, stochastic: bool = False) -> Policy:
     """A `Policy` from a checkpoint (or a run folder: its newest checkpoint).
 
-    z_demo, first that applies: `z_demo` itself; the product over `demos` (e.g. 10
-    scripted episodes of an unseen terrain); the one recorded for `terrain` at training
-    time; the recorded one when the checkpoint knows a single terrain. Checkpoints
+    z_demo: `z_demo` itself, else `z_demo_for(encoders, meta, terrain, demos)`. Checkpoints
     without encoders need none.
     """
     agent, encoders, meta = load_agent(path)
     if encoders is None:
         return Policy(agent, None, None, stochastic=stochastic)
-    if z_demo is None and demos:
-        z_demo = encoders.z_demo(list(demos)[: encoders.cfg.max_demos])
     if z_demo is None:
-        table = {t: v["z_demo"] for t, v in (meta.get("z_demo_by_terrain") or {}).items() if v.get("z_demo")}
-        if terrain is None and len(table) == 1:
-            terrain = next(iter(table))
-        if terrain not in table:
-            raise ValueError(f"load_policy: terrain={terrain!r} has no recorded z_demo in {meta['path']}; "
-                             f"recorded: {', '.join(sorted(table)) or 'none'}. Pass terrain=..., z_demo=... or "
-                             "demos=[...] (scripted episodes of the terrain).")
-        z_demo = table[terrain]
+        z_demo = z_demo_for(encoders, meta, terrain, demos)
     return Policy(agent, encoders, np.asarray(z_demo, np.float32), stochastic=stochastic)

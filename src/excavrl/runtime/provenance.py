@@ -10,7 +10,7 @@ import threading
 from importlib import metadata
 from pathlib import Path
 
-# Re-exported for the modules that still import them from here (experiments/check_sim.py, bench_*.py).
+# Re-exported for the modules that still import them from here (checks/check_sim.py, bench_*.py).
 from .files import short_hash, write_atomic, write_json_atomic  # noqa: F401
 
 

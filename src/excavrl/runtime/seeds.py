@@ -5,7 +5,7 @@ never overlap, so no two uses of the testbed share a bed and first contact point
     1_000_000 ..    simulated teleoperation (`collect`, `data check-extraction`, `data compare-sources`)
     2_000_000 ..    human teleoperation (`teleop`)
     3_000_000 ..    online fine-tuning episodes, 10_000 per training seed
-    4_000_000 ..    the fixed-action baseline's search (`experiments.fixed_action`)
+    4_000_000 ..    the fixed-action baseline's search (`pipeline.fixed_action`)
     5_000_000 ..    evaluation trials (shared by every method: comparisons are paired)
 """
 

@@ -155,7 +155,7 @@ register(TerrainSpec(
 
 
 def _register_from_environment() -> None:
-    """User terrains of a config file (`experiments.config_file`) reach every worker process
+    """User terrains of a config file (`pipeline.config`) reach every worker process
     through EXCAVRL_TERRAINS (JSON): a process registers them when it imports the catalog."""
     for fields in json.loads(os.environ.get("EXCAVRL_TERRAINS", "[]")):
         register(TerrainSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}),

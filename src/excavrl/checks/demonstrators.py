@@ -21,12 +21,12 @@ import numpy as np
 from ..data.collect import make_source_policy
 from ..data.episodes import DEMO_SOURCES
 from ..envs.config import physics_key
+from ..pipeline.evaluate import trial_metrics
 from ..policies.rollout import run_episode
+from ..report.stats import bootstrap_ci, cell_stats
 from ..runtime.episode_log import run_resumable
 from ..runtime.parallel import env_for, run_tasks
 from ..runtime.seeds import TELEOP_SEED_BASE
-from .evaluate import trial_metrics
-from .stats import bootstrap_ci, cell_stats
 
 
 def _task_key(task: tuple) -> str:
@@ -56,7 +56,7 @@ def _run(tasks: list, workers: int, log_path: str | None) -> list[dict]:
 
 
 def _source_stats(trials: list[dict]) -> dict:
-    """The evaluation's cell statistics (experiments.stats.cell_stats) a demonstrator comparison reads."""
+    """The evaluation's cell statistics (report.stats.cell_stats) a demonstrator comparison reads."""
     cell = cell_stats(trials)
     return {"return_mean": cell["return_mean"], "return_std": cell["return_std"],
             "success_rate": cell["success_rate"], "jam_rate": cell["jam_rate"],

@@ -1,4 +1,4 @@
-"""Tables 2 and 3 of the paper, from the cell statistics of `excavrl.experiments.stats`.
+"""Tables 2 and 3 of the paper, from the cell statistics of `excavrl.report.stats`.
 
 Layout (both tables): one block of rows per terrain (the training terrains, then the
 held-out ones), one column per method, and in each block one row per quantity:
@@ -219,9 +219,9 @@ def table3(results: dict, stats: dict[str, dict[str, dict]]) -> Table:
 
 
 def table4(results: dict, stats: dict[str, dict[str, dict]]) -> Table | None:
-    """The ablations (experiments.ablations) beside the policies they ablate, with the paired
+    """The ablations (learning.ablations) beside the policies they ablate, with the paired
     difference full - ablation per terrain in the notes; None when the run has none."""
-    from .ablations import ABLATIONS
+    from ..learning.ablations import ABLATIONS
     from .stats import paired_difference
 
     names = [m for m in results["methods"] if m in ABLATIONS]

@@ -1,15 +1,10 @@
 """Evaluation protocol: fixed trial seeds shared by every method, per-trial metrics, cell statistics.
 
-A *policy spec* names what to run, so worker processes can build it themselves:
-    {"kind": "baseline", "name": "vertical_downward" | "scripted"}
-    {"kind": "demonstrator", "name": "scripted" | "teleop"}  (the datasets' demonstrators)
-    {"kind": "checkpoint", "path": <checkpoint dir>, "z_demo": [floats] | None, "weights": sha256}
-    {"kind": "fixed", "action": [8 floats in [-1, 1]]}  (one action held: experiments.fixed_action)
-    (`checkpoint_spec` builds the last: the weights' hash keys logged trials to these weights)
 Trial i of a terrain always uses seed EVAL_SEED_BASE + i (the same bed and first
 contact point for every method): comparisons between methods are paired. Trials run on
 the evaluation beds only (`bed_split="evaluation"`): no bed that produced demonstrations
-or fine-tuning episodes is ever evaluated on.
+or fine-tuning episodes is ever evaluated on. What a trial runs is a policy spec
+(`pipeline.policies`).
 """
 
 from __future__ import annotations
@@ -17,61 +12,16 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
-
 from ..policies.rollout import run_episode
 from ..runtime.episode_log import run_resumable
-from ..runtime.files import short_hash
 from ..runtime.parallel import env_for, run_tasks
 from ..runtime.seeds import EVAL_SEED_BASE
-
-_POLICIES: dict[str, object] = {}
+from .policies import build_policy
 
 
 def eval_seeds(trials: int, offset: int = 0) -> list[int]:
     """The env seeds of trials offset .. offset + trials - 1 (the same for every method; `runtime.seeds`)."""
     return [EVAL_SEED_BASE + offset + i for i in range(trials)]
-
-
-def checkpoint_spec(path: str | Path, z_demo) -> dict:
-    """The spec of a policy checkpoint (a checkpoint or run folder), with the hash of its weights."""
-    from ..learning.checkpoint import WEIGHTS_FILE, CheckpointError, latest_checkpoint
-
-    path = Path(path).resolve()
-    ckpt = path if (path / WEIGHTS_FILE).exists() else latest_checkpoint(path)
-    if ckpt is None:
-        raise CheckpointError(f"{path}: no checkpoint here (expected {WEIGHTS_FILE}, or a run folder with "
-                              "checkpoints/step_<N>/).")
-    digest = short_hash((ckpt / WEIGHTS_FILE).read_bytes())
-    return {"kind": "checkpoint", "path": str(path), "z_demo": None if z_demo is None else list(z_demo),
-            "weights": digest}
-
-
-def build_policy(spec: dict):
-    """The policy a spec names (cached per process: checkpoints load once per worker)."""
-    key = json.dumps(spec, sort_keys=True)
-    if key not in _POLICIES:
-        if spec["kind"] == "baseline":
-            from ..policies.baselines import make_policy
-
-            _POLICIES[key] = make_policy(spec["name"])
-        elif spec["kind"] == "demonstrator":
-            from ..data.collect import make_source_policy
-
-            _POLICIES[key] = make_source_policy(spec["name"])
-        elif spec["kind"] == "fixed":
-            from ..policies.baselines import FixedAction
-
-            _POLICIES[key] = FixedAction(spec["action"])
-        elif spec["kind"] == "checkpoint":
-            from ..learning import load_policy
-
-            z = None if spec.get("z_demo") is None else np.asarray(spec["z_demo"], np.float32)
-            _POLICIES[key] = load_policy(spec["path"], z_demo=z)
-        else:
-            raise ValueError(f"Unknown policy spec kind {spec['kind']!r}: expected baseline, demonstrator, "
-                             "fixed or checkpoint.")
-    return _POLICIES[key]
 
 
 def trial_metrics(result, agent_dt_s: float) -> dict:
@@ -124,7 +74,7 @@ def evaluate_cells(cells: dict, seeds: list[int], workers: int, description: str
     if log is None:
         done = run_tasks(_trial, ordered, workers, description, start_method="forkserver")
     else:
-        rows = run_resumable(_logged_trial, ordered, _trial_key, Path(log), lambda row: True, workers, description,
+        rows = run_resumable(_logged_trial, ordered, trial_key, Path(log), lambda row: True, workers, description,
                              start_method="forkserver")
         done = [{k: v for k, v in row.items() if k != "task_key"} for row in rows]
     trials = [None] * len(tasks)
@@ -137,9 +87,10 @@ def evaluate_cells(cells: dict, seeds: list[int], workers: int, description: str
     return out
 
 
-def _trial_key(task: tuple) -> str:
+def trial_key(task: tuple) -> str:
+    """The key of a logged trial (terrain, policy spec, seed) in an evaluation log."""
     return json.dumps(task, sort_keys=True)
 
 
 def _logged_trial(task: tuple) -> dict:
-    return {"task_key": _trial_key(task), **_trial(task)}
+    return {"task_key": trial_key(task), **_trial(task)}

@@ -50,9 +50,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..runtime.parallel import torch_threads
-from ..runtime.provenance import CPUShare
-from .iql import (
+from ..learning.iql import (
     Batch,
     IQLAgent,
     IQLConfig,
@@ -65,9 +63,11 @@ from .iql import (
     q_backup,
     value_loss,
 )
-from .networks import LOG_STD_MAX, LOG_STD_MIN, StackedMLP
-from .normalization import Normalizer
-from .transitions import ReplayBuffer, Transitions
+from ..learning.networks import LOG_STD_MAX, LOG_STD_MIN, StackedMLP
+from ..learning.normalization import Normalizer
+from ..learning.transitions import ReplayBuffer, Transitions
+from ..runtime.parallel import torch_threads
+from ..runtime.provenance import CPUShare
 
 OBS_DIM, ACT_DIM, BATCH = 22, 8, 256
 GOAL_UPDATES_PER_S = 250  # about twice a plain eager update's rate on two threads (docs/learning.md, "Speed")

@@ -1,7 +1,7 @@
 """Statistics of one table cell (one method on one terrain) from its evaluation trials.
 
 A *trial* is one evaluation episode as results.json records it (see
-`excavrl.experiments.report`): {"seed", "train_seed", "return", "success", "jammed",
+`excavrl.report.report`): {"seed", "train_seed", "return", "success", "jammed",
 "steps", "duration_s", "mean_contact_force_N", "max_contact_force_N"}, SI units.
 
 Choices (duration and force are each chosen so that jamming can never make a method look better):

@@ -11,7 +11,7 @@ Stages, in order (each writes under `<out>/<stage>/`):
                 general policy (on every terrain, the held-out ones included)
     evaluate    every (terrain, method) cell on the shared evaluation seeds
     filmstrips  one penetration per terrain: vertical downward and the learned policy
-    report      results.json, tables, figures, report.md/html (experiments.report)
+    report      results.json, tables, figures, report.md/html (report.write_report)
 A stage is skipped when `<out>/stages/<stage>.json` records the hash of its inputs
 (its settings and the hashes of the stages it depends on); otherwise its folder is
 cleared and it runs again. So an interrupted run resumes where it stopped, changing one
@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -36,93 +35,19 @@ import numpy as np
 
 from ..data.episodes import DEMO_SOURCES
 from ..envs import PenetrationConfig
+from ..learning.ablations import get_ablation
 from ..runtime.executor import current_executor, record_tasks
 from ..runtime.files import short_hash, write_json_atomic
-from ..runtime.parallel import default_workers, run_tasks, torch_threads
+from ..runtime.parallel import default_workers, run_tasks
 from ..runtime.provenance import CPUShare, TreeMemory, code_version, versions
-from ..terrains import get_terrain
-from .ablations import get_ablation
+from .config import ReproduceConfig
+from .jobs import FinetuneJob, TrainJob, episodes_of, filmstrip_job, run_finetune_job, run_train_job
 
 # The evaluation starts this many trials of every cell before the rest of any cell, so a
 # run summarized while it evaluates (`summarize_evaluation`) has every cell measured.
 FIRST_TRIALS = 3
 METHODS = ("vertical_downward", "fixed_action", "demos_scripted", "demos_teleop", "bc", "iql", "iql_finetuned",
            "general", "general_finetuned")
-
-
-@dataclass(frozen=True)
-class ReproduceConfig:
-    """Everything a reproduction depends on (saved as `<out>/config.json`)."""
-
-    preset: str
-    training_terrains: tuple[str, ...]
-    held_out_terrains: tuple[str, ...]
-    scripted_episodes: int  # per training terrain (paper: 100)
-    teleop_episodes: int  # per training terrain (paper: 20)
-    demo_k: int  # scripted demos combined into z_demo at test time (paper: 10)
-    train_seeds: tuple[int, ...]  # one policy of each kind per seed (paper preset: 3)
-    encoder_steps: int  # gradient steps of each VAE
-    iql_steps: int  # offline IQL updates per policy
-    bc_steps: int  # BC updates per policy
-    finetune_rounds: int  # one online episode per round (paper: 20 episodes, ~1500 transitions)
-    eval_trials: int  # trials per cell and training seed (paper: 10)
-    filmstrips: bool = True
-    data_seed: int = 0
-    # Torch threads of each training and fine-tuning job. The weights depend on it (a
-    # matmul split over more threads sums in another order), so it is a setting of the run,
-    # not of the machine: the same on 2 cores or 128, on the local pool or Ray. One thread
-    # per job is also the fastest use of the cores while jobs outnumber them.
-    torch_threads: int = 1
-    # The fixed-action baseline's grid search (experiments.fixed_action): values per searched
-    # parameter (levels^2 x 3 candidates) and episodes per candidate, on training beds.
-    fixed_action_levels: int = 3
-    fixed_action_episodes: int = 1
-    # Policies retrained with one thing taken away (experiments.ablations), evaluated beside the full ones.
-    ablations: tuple[str, ...] = ()
-
-    def __post_init__(self) -> None:
-        for name in ("training_terrains", "held_out_terrains", "train_seeds", "ablations"):
-            object.__setattr__(self, name, tuple(getattr(self, name)))
-        for name in self.ablations:
-            get_ablation(name)  # unknown names fail here, naming the valid ones
-        for t in self.training_terrains + self.held_out_terrains:
-            get_terrain(t)  # unknown ids fail here, naming the valid ones
-        if not self.training_terrains:
-            raise ValueError("ReproduceConfig.training_terrains is empty: name at least one terrain.")
-        if set(self.training_terrains) & set(self.held_out_terrains):
-            raise ValueError("ReproduceConfig: a terrain cannot be both a training and a held-out terrain.")
-        for name in ("scripted_episodes", "demo_k", "eval_trials", "finetune_rounds", "torch_threads",
-                     "fixed_action_levels", "fixed_action_episodes"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"ReproduceConfig.{name}={getattr(self, name)} must be >= 1.")
-        for name in ("teleop_episodes", "encoder_steps", "iql_steps", "bc_steps"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"ReproduceConfig.{name}={getattr(self, name)} must be >= 0.")
-        if not self.train_seeds or min(self.train_seeds) < 0:
-            raise ValueError(f"ReproduceConfig.train_seeds={self.train_seeds}: give one or more seeds >= 0.")
-        if self.demo_k > self.scripted_episodes:
-            raise ValueError(f"ReproduceConfig.demo_k={self.demo_k} exceeds scripted_episodes="
-                             f"{self.scripted_episodes}: z_demo needs that many scripted demos per terrain.")
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-
-def _load_presets() -> dict:
-    """The shipped presets, one TOML file each (experiments/presets/): the files a user copies."""
-    from .config_file import PRESETS_DIR, load_config
-
-    return {p.stem: load_config(p) for p in sorted(PRESETS_DIR.glob("*.toml"))}
-
-
-PRESETS = _load_presets()
-
-
-def preset(name: str) -> ReproduceConfig:
-    try:
-        return PRESETS[name]
-    except KeyError:
-        raise ValueError(f"Unknown preset {name!r}; valid: {', '.join(PRESETS)}.") from None
 
 
 def _hash(payload) -> str:
@@ -187,7 +112,7 @@ class Pipeline:
                 outputs = fn(folder)
         finally:
             peak_mb = memory.stop()
-        # Each map's tasks with their wall and CPU seconds: what the cost model (experiments.plan) reads.
+        # Each map's tasks with their wall and CPU seconds: what the cost model (pipeline.plan) reads.
         record = {"hash": h, "wall_s": time.perf_counter() - t0, "cpu_share": share.result(), "resumed": resumed,
                   "peak_rss_MB": peak_mb, "executor": current_executor().name, "workers": self.workers,
                   "maps": [m.to_dict() for m in maps], "code": code, "outputs": outputs}
@@ -226,7 +151,7 @@ class Pipeline:
 
     def episodes(self, terrain: str, source: str | None = None) -> list:
         """This config's episodes of `terrain` (its seeds only), scripted and teleop unless `source`."""
-        return _episodes_of(self.out, self._seeds, terrain, source)
+        return episodes_of(self.out, self._seeds, terrain, source)
 
     def encoders(self) -> dict:
         from ..learning import EncoderConfig, train_encoders
@@ -243,7 +168,7 @@ class Pipeline:
 
         return self._stage("encoders", key, run)
 
-    def _policy_dir(self, kind: str, terrain: str | None, seed: int) -> Path:
+    def policy_dir(self, kind: str, terrain: str | None, seed: int) -> Path:
         stage = "finetune" if kind.endswith("_finetuned") else "policies"
         return self.out / stage / kind / (terrain or "all") / f"seed{seed}"
 
@@ -253,24 +178,24 @@ class Pipeline:
         return {algo: {"steps": n, "log_every": max(1, n // 50), "checkpoint_every": max(1, n // 4)}
                 for algo, n in (("iql", c.iql_steps), ("bc", c.bc_steps))}
 
-    def train_task(self, kind: str, terrain: str | None, seed: int) -> _TrainJob:
+    def train_task(self, kind: str, terrain: str | None, seed: int) -> TrainJob:
         """The job training policy `kind` ("iql", "bc", "general", or an ablation's name) on `terrain`
         (None: all training terrains)."""
         c = self.cfg
         if kind in c.ablations:
             a = get_ablation(kind)
-            return _TrainJob(str(self.out), self._seeds, "iql", c.training_terrains if terrain is None else (terrain,),
+            return TrainJob(str(self.out), self._seeds, "iql", c.training_terrains if terrain is None else (terrain,),
                              str(self._ablation_dir(kind, terrain, seed)), seed,
                              {**self.train_settings()["iql"], **a.iql}, c.torch_threads, a.encoders)
         settings = self.train_settings()["bc" if kind == "bc" else "iql"]
-        return _TrainJob(str(self.out), self._seeds, kind, c.training_terrains if terrain is None else (terrain,),
-                         str(self._policy_dir(kind, terrain, seed)), seed, settings, c.torch_threads)
+        return TrainJob(str(self.out), self._seeds, kind, c.training_terrains if terrain is None else (terrain,),
+                         str(self.policy_dir(kind, terrain, seed)), seed, settings, c.torch_threads)
 
     def _ablation_dir(self, name: str, terrain: str | None, seed: int) -> Path:
         return self.out / "ablations" / name / (terrain or "all") / f"seed{seed}"
 
     def ablations(self) -> dict:
-        """Train every ablation of the config (experiments.ablations) for every training seed."""
+        """Train every ablation of the config (learning.ablations) for every training seed."""
         c = self.cfg
         key = {"encoders": self.hashes["encoders"], **self.train_settings(), "seeds": c.train_seeds,
                "terrains": c.training_terrains, "torch_threads": c.torch_threads,
@@ -282,7 +207,7 @@ class Pipeline:
                 terrains = [None] if get_ablation(name).kind == "general" else list(c.training_terrains)
                 jobs += [(name, t, seed) for seed in c.train_seeds for t in terrains]
             if jobs:
-                run_tasks(_run_train_job, [self.train_task(*j) for j in jobs], self.job_workers(),
+                run_tasks(run_train_job, [self.train_task(*j) for j in jobs], self.job_workers(),
                           "ablations (IQL variants)", on_result=lambda m: self.log(f"  {m}"),
                           start_method="forkserver", cpus=c.torch_threads)
             return {}
@@ -293,12 +218,12 @@ class Pipeline:
         """How many training or fine-tuning jobs run at once: the workers' CPUs, `torch_threads` to a job."""
         return max(1, self.workers // self.cfg.torch_threads)
 
-    def finetune_task(self, kind: str, terrain: str, seed: int) -> _FinetuneJob:
+    def finetune_task(self, kind: str, terrain: str, seed: int) -> FinetuneJob:
         """The job fine-tuning policy `kind` ("iql": terrain's own, "general") online on `terrain`."""
         c = self.cfg
-        source = self._policy_dir(kind, None if kind == "general" else terrain, seed)
-        return _FinetuneJob(str(self.out), self._seeds, kind, str(source), terrain, c.training_terrains,
-                            terrain in c.held_out_terrains, str(self._policy_dir(f"{kind}_finetuned", terrain, seed)),
+        source = self.policy_dir(kind, None if kind == "general" else terrain, seed)
+        return FinetuneJob(str(self.out), self._seeds, kind, str(source), terrain, c.training_terrains,
+                            terrain in c.held_out_terrains, str(self.policy_dir(f"{kind}_finetuned", terrain, seed)),
                             seed, c.finetune_rounds, c.torch_threads)
 
     def policies(self) -> dict:
@@ -313,7 +238,7 @@ class Pipeline:
                 jobs += [("iql", t, seed) for t in c.training_terrains]
             jobs += [("bc", t, seed) for seed in c.train_seeds for t in c.training_terrains]
             tasks = [self.train_task(kind, t, seed) for kind, t, seed in jobs]
-            run_tasks(_run_train_job, tasks, self.job_workers(), "policies (BC, IQL, general IQL)",
+            run_tasks(run_train_job, tasks, self.job_workers(), "policies (BC, IQL, general IQL)",
                       on_result=lambda m: self.log(f"  {m}"), start_method="forkserver", cpus=c.torch_threads)
             return {}
 
@@ -332,7 +257,7 @@ class Pipeline:
                 jobs += [("general", t, seed) for t in c.training_terrains]
                 jobs += [("iql", t, seed) for t in c.training_terrains]
             tasks = [self.finetune_task(kind, terrain, seed) for kind, terrain, seed in jobs]
-            run_tasks(_run_finetune_job, tasks, self.job_workers(), "fine-tuning (online IQL)",
+            run_tasks(run_finetune_job, tasks, self.job_workers(), "fine-tuning (online IQL)",
                       on_result=lambda m: self.log(f"  {m}"), start_method="forkserver", cpus=c.torch_threads)
             return {}
 
@@ -360,11 +285,12 @@ class Pipeline:
             self._frozen = load_encoders(self.out / "encoders" / "encoders")
         return self._frozen
 
-    def _z_demo(self, terrain: str) -> list[float]:
-        """z_demo of a terrain from `demo_k` of its scripted demos (the test-time protocol)."""
-        enc = self._encoders()
+    def z_demo(self, terrain: str) -> list[float]:
+        """z_demo of a terrain from `demo_k` of its scripted demos (the test-time protocol: `learning.z_demo_for`)."""
+        from ..learning import z_demo_for
+
         demos = self.episodes(terrain, "scripted")[: self.cfg.demo_k]
-        return [float(v) for v in enc.z_demo(demos)]
+        return [float(v) for v in z_demo_for(self._encoders(), {}, terrain, demos)]
 
     def _z_demo_points(self):
         """z_demo of every scripted demo (K = 1), held-out terrains included, and the probes' accuracies
@@ -381,7 +307,8 @@ class Pipeline:
         return np.asarray(z1).tolist(), [str(t) for t in t1], probe, products.get("test_accuracy"), products.get("k")
 
     def evaluate(self) -> dict:
-        from .evaluate import checkpoint_spec, eval_seeds, evaluate_cells
+        from .evaluate import eval_seeds, evaluate_cells
+        from .policies import checkpoint_spec
 
         c = self.cfg
         key = {"finetune": self.hashes["finetune"], "fixed_action": self.hashes["fixed_action"],
@@ -391,7 +318,7 @@ class Pipeline:
         def run(folder: Path) -> dict:
             runs: dict = {}  # (terrain, method, train seed) -> (terrain, policy spec, train seed)
             for terrain in c.training_terrains + c.held_out_terrains:
-                z = self._z_demo(terrain)
+                z = self.z_demo(terrain)
                 runs[(terrain, "vertical_downward", None)] = (terrain, {"kind": "baseline",
                                                                         "name": "vertical_downward"}, None)
                 # The demonstrators run on the evaluation seeds too, so every comparison with
@@ -408,7 +335,7 @@ class Pipeline:
                     methods = [("bc", terrain), ("iql", terrain), ("iql_finetuned", terrain)] + methods
                 for method, dir_terrain in methods:
                     for s in c.train_seeds:
-                        runs[(terrain, method, s)] = (terrain, checkpoint_spec(self._policy_dir(method, dir_terrain, s),
+                        runs[(terrain, method, s)] = (terrain, checkpoint_spec(self.policy_dir(method, dir_terrain, s),
                                                                                z), s)
                 for name in c.ablations:
                     a = get_ablation(name)
@@ -443,13 +370,13 @@ class Pipeline:
             tasks = []
             for terrain in c.training_terrains + c.held_out_terrains:
                 learned = ("iql", terrain) if terrain in c.training_terrains else ("general_finetuned", terrain)
-                spec = {"kind": "checkpoint", "path": str(self._policy_dir(*learned, c.train_seeds[0])),
-                        "z_demo": self._z_demo(terrain)}
+                spec = {"kind": "checkpoint", "path": str(self.policy_dir(*learned, c.train_seeds[0])),
+                        "z_demo": self.z_demo(terrain)}
                 tasks += [(terrain, "vertical_downward", {"kind": "baseline", "name": "vertical_downward"},
                            str(folder / f"{terrain}_vertical_downward.png"), seed),
                           (terrain, learned[0], spec, str(folder / f"{terrain}_{learned[0]}.png"), seed)]
             # One episode per worker at a time: rendering every frame is the slow part.
-            done = run_tasks(_filmstrip_job, tasks, self.workers, "filmstrips", start_method="forkserver")
+            done = run_tasks(filmstrip_job, tasks, self.workers, "filmstrips", start_method="forkserver")
             errors = [err for _, _, err in done if err]
             if errors:  # no OpenGL here: the report notes the missing pictures
                 self.log(f"  no filmstrips: {errors[0]}")
@@ -461,7 +388,7 @@ class Pipeline:
         return self._stage("filmstrips", key, run)
 
     def report(self, films: dict) -> dict:
-        from .report import write_report
+        from ..report.report import write_report
 
         c = self.cfg
         cells = json.loads((self.out / "evaluate" / "cells.json").read_text())
@@ -517,7 +444,7 @@ class Pipeline:
         t_report = time.perf_counter()
         rep = self.report(films)
         self.wall["total"] = time.perf_counter() - t0
-        # The report's time, for the cost model (experiments.plan): it runs in the driver, after every stage.
+        # The report's time, for the cost model (pipeline.plan): it runs in the driver, after every stage.
         write_json_atomic(self.out / "stages" / "report.json",
                           {"wall_s": time.perf_counter() - t_report, "workers": self.workers, "resumed": False,
                            "maps": []})
@@ -551,9 +478,10 @@ def summarize_evaluation(out: str | Path) -> dict:
     while they are of its current weights (a retrained policy's older trials are left out).
     Returns {"preset", "trials", "trials_expected", "cells": {terrain: {method: cell stats}}}.
     """
+    from ..report.stats import cell_stats
     from ..runtime.episode_log import read_log
-    from .evaluate import checkpoint_spec, eval_seeds
-    from .stats import cell_stats
+    from .evaluate import eval_seeds
+    from .policies import checkpoint_spec
 
     out = Path(out).resolve()
     try:
@@ -606,133 +534,6 @@ def summarize_evaluation(out: str | Path) -> dict:
     return {"preset": cfg.preset, "out": str(out), "trials": sum(c["n"] for r in ordered.values()
                                                                 for c in r.values()),
             "trials_expected": expected, "cells": ordered}
-
-
-def _episodes_of(out: Path, seeds: dict, terrain: str, source: str | None = None) -> list:
-    """The run's staged episodes of `terrain` whose seeds the config asked for (`seeds[(terrain, source)]`)."""
-    from ..data.store import staged_episodes
-
-    sources = DEMO_SOURCES if source is None else (source,)
-    return [ep for s in sources for ep in staged_episodes(Path(out) / "data", terrain, s)
-            if ep.seed in seeds.get((terrain, s), ())]
-
-
-@dataclass(frozen=True)
-class _TrainJob:
-    """One offline training, picklable: the worker loads its episodes and the frozen encoders itself."""
-
-    out: str
-    seeds: dict  # (terrain, source) -> episode seeds of this config
-    kind: str  # iql | bc (one terrain) | general (IQL on all training terrains)
-    terrains: tuple[str, ...]
-    dest: str
-    seed: int
-    settings: dict  # IQLConfig / BCConfig fields
-    threads: int  # torch threads (ReproduceConfig.torch_threads)
-    encoders: bool = True  # False: s = c (an ablation without the encoders)
-
-    def __str__(self) -> str:
-        return f"train {self.kind} on {', '.join(self.terrains)}, seed {self.seed} -> {self.dest}"
-
-
-def _run_train_job(job: _TrainJob) -> str:
-    from ..learning import BCConfig, IQLConfig, load_encoders, train_bc, train_iql
-
-    t0 = time.perf_counter()
-    with torch_threads(job.threads):
-        eps = [ep for t in job.terrains for ep in _episodes_of(Path(job.out), job.seeds, t)]
-        enc = load_encoders(Path(job.out) / "encoders" / "encoders") if job.encoders else None
-        if job.kind == "bc":
-            train_bc(eps, job.dest, BCConfig(seed=job.seed, **job.settings), encoders=enc)
-        else:
-            train_iql(eps, job.dest, IQLConfig(seed=job.seed, **job.settings), encoders=enc)
-    return f"{job.kind} on {', '.join(job.terrains)}, seed {job.seed}: {time.perf_counter() - t0:.0f} s"
-
-
-@dataclass(frozen=True)
-class _FinetuneJob:
-    """Online fine-tuning of one offline policy on one terrain, picklable like `_TrainJob`."""
-
-    out: str
-    seeds: dict
-    kind: str  # iql (per terrain) | general
-    source: str  # the offline policy's run folder
-    terrain: str
-    training_terrains: tuple[str, ...]
-    held_out: bool
-    dest: str
-    seed: int
-    rounds: int
-    threads: int  # torch threads (ReproduceConfig.torch_threads)
-
-    def __str__(self) -> str:
-        return f"fine-tune {self.kind} on {self.terrain}, seed {self.seed} -> {self.dest}"
-
-
-def _run_finetune_job(job: _FinetuneJob) -> str:
-    from ..learning import FinetuneConfig, finetune, load_agent
-
-    t0 = time.perf_counter()
-    out, dest = Path(job.out), Path(job.dest)
-    done = dest / "done.json"  # a finished job of a stage that was interrupted later is kept
-    if done.exists() and json.loads(done.read_text())["job"] == _finetune_record(job):
-        return f"fine-tuned {job.kind} on {job.terrain}, seed {job.seed}: done before, kept"
-    if dest.exists():
-        shutil.rmtree(dest)  # a job killed mid-way does not resume (online episodes): start it again
-    with torch_threads(job.threads):
-        agent, enc, _ = load_agent(job.source)
-        offline = ([ep for t in job.training_terrains for ep in _episodes_of(out, job.seeds, t)]
-                   if job.kind == "general" else _episodes_of(out, job.seeds, job.terrain))
-        if job.held_out:
-            offline = offline + _episodes_of(out, job.seeds, job.terrain, "scripted")  # its z_demo comes from these
-        finetune(agent, online_collector(job.terrain, job.seed), offline, job.terrain, dest,
-                 FinetuneConfig(rounds=job.rounds, seed=job.seed), encoders=enc)
-        write_json_atomic(done, {"job": _finetune_record(job), "wall_s": time.perf_counter() - t0})
-    return f"fine-tuned {job.kind} on {job.terrain}, seed {job.seed}: {time.perf_counter() - t0:.0f} s"
-
-
-def _finetune_record(job: _FinetuneJob) -> dict:
-    """What a finished fine-tuning depended on, as JSON: paths relative to the run (a moved run
-    folder keeps its jobs); its torch threads too (the weights depend on them)."""
-    rec = {k: v for k, v in dataclasses.asdict(job).items() if k not in ("out", "seeds")}
-    rec.update(source=os.path.relpath(job.source, job.out), dest=os.path.relpath(job.dest, job.out))
-    rec["seeds"] = sorted([t, s, sorted(v)] for (t, s), v in job.seeds.items())
-    return json.loads(json.dumps(rec))
-
-
-def _filmstrip_job(task: tuple) -> tuple[str, str, str | None]:
-    """Render one penetration to a filmstrip PNG; (terrain, name, error or None)."""
-    import torch
-
-    from .evaluate import build_policy
-    from .render import render_episode
-
-    terrain, name, spec, path, seed = task
-    torch.set_num_threads(1)  # one worker per core
-    try:
-        render_episode(terrain, build_policy(spec), path, seed)
-    except RuntimeError as exc:
-        return terrain, name, str(exc)
-    return terrain, name, None
-
-
-def online_collector(terrain: str, seed: int):
-    """`collect(policy, n)` for fine-tuning: episodes of the current policy on `terrain`."""
-    from ..data.recording import record_episode
-    from ..runtime.parallel import env_for
-    from ..runtime.seeds import online_seed_base
-
-    counter = {"i": 0}
-    base = online_seed_base(seed)  # disjoint from the data's seeds and the evaluation's (`runtime.seeds`)
-
-    def collect(policy, n: int) -> list:
-        out = []
-        for _ in range(n):
-            out.append(record_episode(env_for(terrain), policy, base + counter["i"], source="policy"))
-            counter["i"] += 1
-        return out
-
-    return collect
 
 
 def _sim_key(terrains: tuple[str, ...]) -> dict:

@@ -43,7 +43,7 @@ Outputs in out_dir: table2.md/.csv, table3.md/.csv, figures/*.png, report.md,
 report.html, report.json (cell statistics, claims, skipped). Every file is written to a
 temporary name and renamed, so no half-written file is ever read as a result; a figure
 skipped this time has its older PNG removed, so no stale picture is presented either.
-How each number is computed: docs/report.md and `excavrl.experiments.stats`.
+How each number is computed: docs/report.md and `excavrl.report.stats`.
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ class _Checker:
 
     def fail(self, message: str):
         raise ResultsError(f"{self.source}: {message}. The schema is in the docstring of "
-                           "excavrl.experiments.report; rerun the pipeline to rewrite the file.")
+                           "excavrl.report.report; rerun the pipeline to rewrite the file.")
 
     def get(self, obj: dict, key: str, where: str, kind: str):
         name = f"{where}.{key}" if where else key
@@ -719,14 +719,3 @@ def write_report(out_dir: str | Path, *, n_boot: int = N_BOOT, seed: int = BOOT_
     files.append(write_atomic(out_dir / "report.md", render_markdown(results, tables, claims, figures, skipped)))
     files.append(write_atomic(out_dir / "report.html", render_html(results, tables, claims, figures, skipped)))
     return {"files": [str(p) for p in files], "claims": claims, "skipped": skipped}
-
-
-if __name__ == "__main__":  # python -m excavrl.experiments.report OUT_DIR
-    import sys
-
-    if len(sys.argv) != 2:
-        sys.exit("usage: python -m excavrl.experiments.report OUT_DIR  (the folder holding results.json)")
-    report = write_report(sys.argv[1], progress=lambda m: print(f"report: {m}", file=sys.stderr))
-    for c in report["claims"]:
-        print(f"claim {c['id']}: {c['verdict']}")
-    print("\n".join(report["files"]))

@@ -17,12 +17,12 @@ from ..envs import PenetrationConfig
 from ..envs.config import physics_key
 from ..policies.baselines import POLICIES, make_policy
 from ..policies.rollout import run_episode
+from ..report.stats import bootstrap_ci, wilson_ci
 from ..runtime.episode_log import read_log, run_resumable
 from ..runtime.parallel import env_for, run_tasks
 from ..runtime.provenance import versions, write_json_atomic
 from ..scene.beds import get_strip
 from ..terrains import get_terrain
-from .stats import bootstrap_ci, wilson_ci
 
 FIXED_SEQUENCE_SEED = 12345  # the fixed action sequence of the distribution check
 

@@ -22,8 +22,8 @@ def render_episode(terrain: str, policy, out: str, seed: int = 0,
 
     import excavrl  # noqa: F401
 
-    from ..policies.baselines import make_policy
-    from ..policies.rollout import run_episode
+    from .baselines import make_policy
+    from .rollout import run_episode
 
     out_path = Path(out)
     suffix = out_path.suffix.lower()
