@@ -326,8 +326,8 @@ def test_choices_are_validated_and_listed(args):
 
 
 def test_terrain_all_is_every_terrain_and_training_the_training_terrains():
-    from excavrl.cli import _terrain_list
     from excavrl.terrains import TRAINING_TERRAINS, terrain_names
+    from excavrl.terrains.select import select_terrains as _terrain_list
 
     assert _terrain_list("all") == list(terrain_names())
     assert _terrain_list("training") == list(TRAINING_TERRAINS)

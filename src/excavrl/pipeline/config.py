@@ -143,6 +143,22 @@ def register_user_terrains(tables: dict) -> list[str]:
     return [s.name for s in specs]
 
 
+def register_terrain_file(path: str | Path) -> list[str]:
+    """Validate and register the `[terrains.<id>]` tables of a TOML file (`excavrl terrains --spec`);
+    returns their ids. Errors name the file and the fix."""
+    path = Path(path)
+    try:
+        tables = tomllib.loads(path.read_text()).get("terrains", {})
+        if not tables:
+            raise ValueError("it has no [terrains.<id>] table: write one per terrain, with the fields of "
+                             "TerrainSpec (docs/physics.md, 'Terrains').")
+        return register_user_terrains(tables)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such terrain file.") from None
+    except (ValueError, TypeError, tomllib.TOMLDecodeError) as exc:
+        raise ValueError(f"{path}: {exc}") from None
+
+
 def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()):
     """The ReproduceConfig a TOML file (plus `--set` overrides) describes, its user terrains
     registered first. Errors name the file, the key and the fix."""

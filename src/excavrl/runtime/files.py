@@ -104,3 +104,11 @@ def _json_default(obj):
     except ImportError:  # pragma: no cover
         pass
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+def require_path(path: str | Path, option: str, fix: str) -> Path:
+    """`path` if it exists; else a FileNotFoundError naming the option, the path and the fix."""
+    p = Path(path).expanduser()
+    if not p.exists():
+        raise FileNotFoundError(f"{option} {p}: no such file or folder. {fix}")
+    return p

@@ -180,3 +180,8 @@ def _pss_bytes(pid: int) -> int | None:
     except (OSError, ValueError, IndexError):
         return None
     return None
+
+
+def write_report_json(path: str | Path, report: dict) -> Path:
+    """Write a command's JSON report with the versions that produced it."""
+    return write_json_atomic(path, {**report, "versions": versions()})
