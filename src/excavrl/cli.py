@@ -15,7 +15,9 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
+from .checks import tables
 from .data.episodes import DEMO_SOURCES
+from .pipeline import commands
 from .pipeline.config import preset_names
 from .policies.baselines import POLICIES
 from .runtime.executor import EXECUTORS
@@ -129,7 +131,6 @@ def check_sim_cmd(
 ) -> None:
     """Measure the testbed's phenomena and stability per terrain."""
     from .checks.check_sim import check_sim
-    from .checks.tables import check_sim_tables
     from .runtime.parallel import default_workers
 
     with _run(executor, address):
@@ -137,7 +138,7 @@ def check_sim_cmd(
             raise ValueError("--episodes must be >= 1 and --random-episodes >= 0.")
         report = check_sim(select_terrains(terrain), episodes, random_episodes, workers or default_workers(),
                            json_path, compare)
-    _show(check_sim_tables(report, episodes), json_path=json_path)
+    _show(tables.check_sim_tables(report, episodes), json_path=json_path)
 
 
 @bench_app.command("sim")
@@ -153,14 +154,13 @@ def bench_sim_cmd(
     """Real-time factor per terrain on one core, time split and peak memory."""
     from .checks.bench_beds import parse_overrides
     from .checks.bench_sim import bench_sim
-    from .checks.tables import bench_sim_tables
 
     with _run(executor, address):
         if workers < 1:
             raise ValueError(f"--workers {workers}: give 1 or more.")
         report = bench_sim(select_terrains(terrain), episodes, json_path, workers, compare=compare,
                            scene_overrides=parse_overrides(scene))
-    _show(bench_sim_tables(report), json_path=json_path)
+    _show(tables.bench_sim_tables(report), json_path=json_path)
 
 
 @bench_app.command("beds")
@@ -173,23 +173,21 @@ def bench_beds_cmd(
 ) -> None:
     """Settling cost per bed, and whether a settled bed stays at rest under the episode physics."""
     from .checks.bench_beds import bench_beds, parse_overrides
-    from .checks.tables import bench_beds_table
 
     with _errors():
         if not still_seconds > 0:
             raise ValueError(f"--still-seconds={still_seconds} is invalid: it must be > 0.")
         report = bench_beds(select_terrains(terrain), json_path, parse_overrides(scene), still_seconds)
-    _show(bench_beds_table(report, still_seconds), json_path=json_path)
+    _show(tables.bench_beds_table(report, still_seconds), json_path=json_path)
 
 
 @bench_app.command("train")
 def bench_train_cmd(threads: Annotated[int, _opt("torch threads.")] = 2, json_path: JsonPath = None) -> None:
     """IQL gradient updates per second (batch 256) and GFLOP/s against the host's measured matmul peak."""
     from .checks.bench_train import bench_train
-    from .checks.tables import bench_train_lines
 
     report = bench_train(threads=threads)
-    _show(bench_train_lines(report, threads), json_path=json_path, report=report)
+    _show(tables.bench_train_lines(report, threads), json_path=json_path, report=report)
 
 
 @app.command()
@@ -217,10 +215,9 @@ def episode(terrain: OneTerrain = "sand", policy: Policy = PolicyName.scripted,
     """Run one episode and print its summary as JSON (the quickest smoke test)."""
     import json
 
-    from .pipeline.commands import episode_summary
 
     with _errors():
-        result = episode_summary(terrain, policy.value, seed)
+        result = commands.episode_summary(terrain, policy.value, seed)
     console.print_json(json.dumps(result))
 
 
@@ -237,13 +234,11 @@ def collect(
     data_dir: DataDir = None, json_path: JsonPath = None,
 ) -> None:
     """Collect demonstrations into Minari datasets (resumable: rerun to finish)."""
-    from .pipeline.commands import collect_demonstrations, collect_table
-
     sources = DEMO_SOURCES if source is Source.both else (source.value,)
     with _run(executor, address):
-        report = collect_demonstrations(terrain, sources, episodes, preset is not None, seed, data_dir, workers,
-                                        json_path)
-    _show(collect_table(report), "datasets: " + ", ".join(report["datasets"]), json_path=json_path)
+        report = commands.collect_demonstrations(terrain, sources, episodes, preset is not None, seed, data_dir,
+                                                 workers, json_path)
+    _show(commands.collect_table(report), "datasets: " + ", ".join(report["datasets"]), json_path=json_path)
 
 
 @app.command()
@@ -289,10 +284,9 @@ def data_summary(
 ) -> None:
     """Per-dataset statistics (JSON) and plots (PNG)."""
     from .data.summary import summarize, summary_table
-    from .pipeline.commands import data_folder
 
     with _errors():
-        dd = data_folder(data_dir, must_exist=True)
+        dd = commands.data_folder(data_dir, must_exist=True)
         report = summarize(dd, Path(out) if out else Path(dd.root) / "summary",
                            progress=lambda ds: console.print(f"reading {ds}"))
     _show(summary_table(report))
@@ -305,13 +299,12 @@ def data_check_extraction(
     workers: Workers = 0, executor: Executor = None, address: Address = None, json_path: JsonPath = None,
 ) -> None:
     """Replay extracted teleoperation actions on the same beds; report the bucket-path error."""
-    from .checks.tables import extraction_table
     from .data.collect import check_extraction
     from .runtime.parallel import default_workers
 
     with _run(executor, address):
         report = check_extraction(select_terrains(terrain), episodes, workers or default_workers())
-    _show(extraction_table(report), json_path=json_path, report=report)
+    _show(tables.extraction_table(report), json_path=json_path, report=report)
 
 
 @data_app.command("compare-sources")
@@ -322,13 +315,12 @@ def data_compare_sources(
 ) -> None:
     """Scripted and simulated teleop demonstrators on the same beds: paired return difference."""
     from .checks.demonstrators import compare_sources
-    from .checks.tables import compare_sources_table
     from .runtime.parallel import default_workers
 
     with _run(executor, address):
         report = compare_sources(select_terrains(terrain), episodes, workers or default_workers(),
                                  log_path=None if json_path is None else json_path + ".episodes.jsonl")
-    _show(compare_sources_table(report, episodes), json_path=json_path, report=report)
+    _show(tables.compare_sources_table(report, episodes), json_path=json_path, report=report)
 
 
 @app.command()
@@ -352,7 +344,6 @@ def reproduce(
         "numbers) instead of computing them again.", "--reuse-other-code")] = False,
 ) -> None:
     """Reproduce the paper in simulation: datasets, encoders, BC/IQL, fine-tuning, evaluation, report."""
-    from .pipeline import commands
     from .pipeline.config import load_config, preset_path
 
     with _errors():
@@ -371,10 +362,8 @@ def train_encoders_cmd(
     steps: Annotated[int, _opt("Gradient steps of each VAE.")] = 2000, data_dir: DataDir = None,
 ) -> None:
     """Train the two LSTM auto-encoders (z_t, z_demo), then freeze them."""
-    from .pipeline.commands import train_encoders_run
-
     with _errors():
-        train_encoders_run(terrain, steps, out, data_dir)
+        commands.train_encoders_run(terrain, steps, out, data_dir)
     console.print(f"encoders in {out}/encoders; diagnostics in {out}/diagnostics.json")
 
 
@@ -389,10 +378,8 @@ def train(
     seed: Annotated[int, _opt("Training seed.")] = 0, data_dir: DataDir = None,
 ) -> None:
     """Train an IQL or BC policy on the demonstrations of the terrains --terrain names."""
-    from .pipeline.commands import train_policy
-
     with _errors():
-        train_policy(algo.value, terrain, steps, seed, encoders, out, data_dir)
+        commands.train_policy(algo.value, terrain, steps, seed, encoders, out, data_dir)
     console.print(f"{algo.value} policy in {out} (curves.csv, curves.png, checkpoints/)")
 
 
@@ -406,10 +393,8 @@ def finetune(
     seed: Annotated[int, _opt("Seed of the online episodes and action noise.")] = 0, data_dir: DataDir = None,
 ) -> None:
     """Online fine-tuning: collect episodes with the current policy, append them, continue IQL."""
-    from .pipeline.commands import finetune_policy
-
     with _errors():
-        finetune_policy(policy, out, terrain, rounds, demos, seed, data_dir)
+        commands.finetune_policy(policy, out, terrain, rounds, demos, seed, data_dir)
     console.print(f"fine-tuned policy in {out}")
 
 
@@ -424,11 +409,9 @@ def evaluate(
     json_path: Annotated[str | None, _opt("Write the trials and statistics here.", "--json")] = None,
 ) -> None:
     """Evaluate a policy on the testbed: return, success, jams, duration, contact force."""
-    from .pipeline.commands import evaluate_policy, summary_json
-
     with _run(executor, address):
-        stats = evaluate_policy(policy, terrain, episodes, workers, data_dir, json_path)
-    console.print_json(summary_json(stats))
+        stats = commands.evaluate_policy(policy, terrain, episodes, workers, data_dir, json_path)
+    console.print_json(commands.summary_json(stats))
     _show(json_path=json_path)
 
 
