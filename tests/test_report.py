@@ -607,3 +607,15 @@ def test_the_header_says_which_beds_the_evaluations_ran_on(tmp_path):
     _write(out, results)
     write_report(out, n_boot=N_BOOT)
     assert text in (out / "report.md").read_text()
+
+
+def test_python_m_excavrl_report_rewrites_a_runs_report(tmp_path, capsys):
+    from excavrl.report.__main__ import main
+
+    out = tmp_path / "run"
+    out.mkdir()
+    _write(out, make_results())
+    assert main([str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "claim 1:" in printed and str(out / "report.html") in printed
+    assert main([]) == 2  # no folder: the usage
