@@ -141,7 +141,7 @@ def test_check_sim_reruns_episodes_logged_with_other_physics(tmp_path):
     assert rerun["episode_return"] == rows[0]["episode_return"]
 
 
-def test_check_sim_reruns_the_scriptedepisodes_of_another_demonstrator_version(tmp_path, monkeypatch):
+def test_check_sim_reruns_the_scripted_episodes_of_another_demonstrator_version(tmp_path, monkeypatch):
     from excavrl.policies.baselines import Scripted
 
     out = tmp_path / "check.json"

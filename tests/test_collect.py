@@ -63,7 +63,7 @@ def test_sigkill_mid_collection_then_resume(tmp_path):
         del os.environ["MINARI_DATASETS_PATH"]
 
 
-def testepisodes_of_another_demonstrator_version_are_never_mixed_in(tmp_path, monkeypatch):
+def test_episodes_of_another_demonstrator_version_are_never_mixed_in(tmp_path, monkeypatch):
     from excavrl.policies.operator import SimulatedOperator
 
     req = [CollectionRequest("sand", "teleop", 1)]
@@ -78,7 +78,7 @@ def testepisodes_of_another_demonstrator_version_are_never_mixed_in(tmp_path, mo
     assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before  # nothing touched
 
 
-def testepisodes_of_other_physics_are_never_mixed_in(tmp_path, monkeypatch):
+def test_episodes_of_other_physics_are_never_mixed_in(tmp_path, monkeypatch):
     """A changed halt threshold (or terrain spec, or reward) is other physics: refused, nothing touched."""
     from excavrl.control.reflex import ReflexConfig
     from excavrl.data import collect as collect_module
