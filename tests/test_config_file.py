@@ -110,3 +110,14 @@ def test_the_cli_takes_a_config_and_refuses_a_bad_one_before_running(tmp_path, c
     assert ok.exit_code == 0 and "valid terrain(s): gravel" in " ".join(ok.output.split())
     missing = runner.invoke(app, ["reproduce", "--config", str(tmp_path / "none.toml")])
     assert missing.exit_code != 0 and "no such config file" in missing.output
+
+
+def test_every_command_takes_user_terrains_before_it(tmp_path, clean_registry):
+    # `excavrl --spec FILE COMMAND`: the command (bench beds, check-sim, ...) sees the file's terrains
+    path = tmp_path / "gravel.toml"
+    path.write_text(GRAVEL)
+    ok = CliRunner().invoke(app, ["--spec", str(path), "terrains"])
+    assert ok.exit_code == 0 and "gravel" in ok.output and get_terrain("gravel").friction == 0.6
+    assert [d["name"] for d in json.loads(os.environ[TERRAINS_ENV])] == ["gravel"]  # worker processes too
+    bad = CliRunner().invoke(app, ["--spec", str(tmp_path / "none.toml"), "terrains"])
+    assert bad.exit_code != 0 and "no such terrain file" in bad.output

@@ -105,9 +105,21 @@ def _show(*items, json_path: str | None = None, report: dict | None = None) -> N
         console.print(f"wrote {json_path}")
 
 
+@app.callback()
+def _user_terrains(spec: Annotated[str | None, _opt(
+        "A TOML file with \\[terrains.<id>] tables (the fields of TerrainSpec, as in a reproduce --config): the "
+        "command, its worker processes included, runs with those terrains too, e.g. `excavrl --spec rocks.toml "
+        "bench beds --terrain my_rocks`.", "--spec")] = None) -> None:
+    from .pipeline.config import register_terrain_file
+
+    if spec is not None:
+        with _errors():
+            register_terrain_file(spec)
+
+
 @app.command()
 def terrains(spec: Annotated[str | None, _opt(
-        "A TOML file with [terrains.<id>] tables (the fields of TerrainSpec, as in a reproduce --config): validate "
+        "A TOML file with \\[terrains.<id>] tables (the fields of TerrainSpec, as in a reproduce --config): validate "
         "them and list them with the built-in terrains.")] = None) -> None:
     """List the terrain specs."""
     from .pipeline.config import register_terrain_file
