@@ -19,6 +19,25 @@ def test_no_module_imports_another_modules_private_name():
     assert not found, found
 
 
+def test_studies_use_only_public_names():
+    # studies/ (beside the package) are written on the public API: no private module or name
+    studies = Path(__file__).resolve().parents[1] / "studies"
+    found = []
+    for path in sorted(studies.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("excavrl"):
+                names = [*node.module.split("."), *(alias.name for alias in node.names)]
+            elif isinstance(node, ast.Import):
+                names = [p for a in node.names if a.name.startswith("excavrl") for p in a.name.split(".")]
+            elif isinstance(node, ast.Attribute):
+                names = [node.attr]
+            else:
+                continue
+            found += [f"{path.name}:{node.lineno} uses {n}" for n in names
+                      if n.startswith("_") and not n.startswith("__")]
+    assert not found, found
+
+
 # The layers, bottom up: a module imports only from its own layer and those below it.
 LAYERS = ("runtime", "terrains", "scene", "control", "primitives", "envs", "policies", "data", "learning", "report",
           "pipeline", "checks", "cli")

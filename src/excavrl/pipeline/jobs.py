@@ -126,8 +126,9 @@ def filmstrip_job(task: tuple) -> tuple[str, str, str | None]:
     return terrain, name, None
 
 
-def online_collector(terrain: str, seed: int):
-    """`collect(policy, n)` for fine-tuning: episodes of the current policy on `terrain`."""
+def online_collector(terrain: str, seed: int, env=None):
+    """`collect(policy, n)` for fine-tuning: episodes of the current policy on `terrain` (in `env`
+    when given, e.g. one of another `PenetrationConfig`; else the process's env of `terrain`)."""
     from ..data.recording import record_episode
     from ..runtime.parallel import env_for
     from ..runtime.seeds import online_seed_base
@@ -138,7 +139,7 @@ def online_collector(terrain: str, seed: int):
     def collect(policy, n: int) -> list:
         out = []
         for _ in range(n):
-            out.append(record_episode(env_for(terrain), policy, base + counter["i"], source="policy"))
+            out.append(record_episode(env or env_for(terrain), policy, base + counter["i"], source="policy"))
             counter["i"] += 1
         return out
 

@@ -1,0 +1,35 @@
+"""Every study under studies/ smoke-run at its tiny scale, as its command line runs it."""
+import json
+import runpy
+import sys
+from pathlib import Path
+
+import pytest
+
+STUDIES = Path(__file__).resolve().parents[1] / "studies"
+# study -> (extra arguments, the report's list of results, keys each result has)
+EXPECT = {
+    "halt_sweep": (["--workers", "1"], "cells", {"terrain", "policy", "halt_N", "jam_rate", "peak_reached_rate"}),
+    "plunge_speed": (["--workers", "1"], "cells", {"terrain", "speed_m_s", "jammed_rate", "success_rate"}),
+    "operator_variants": (["--workers", "1"], "cells", {"terrain", "variant", "difference_to_scripted",
+                                                       "difference_ci95"}),
+    "finetune_actor_lr": ([], "policies", {"policy", "actor_lr", "return_mean", "success_rate"}),
+}
+
+
+def test_every_study_has_a_smoke_run():
+    assert {p.stem for p in STUDIES.glob("*.py")} == set(EXPECT)
+
+
+@pytest.mark.parametrize("name", sorted(EXPECT))
+def test_study_runs_at_tiny_scale_and_writes_its_report(name, tmp_path, monkeypatch):
+    extra, key, fields = EXPECT[name]
+    monkeypatch.setattr(sys, "argv", [f"{name}.py", "--scale", "tiny", "--out", str(tmp_path), *extra])
+    runpy.run_path(str(STUDIES / f"{name}.py"), run_name="__main__")
+    report = json.loads((tmp_path / f"{name}.json").read_text())
+    assert report["scale"] == "tiny" and report[key]
+    for row in report[key]:
+        assert fields <= set(row), f"{name}: {sorted(fields - set(row))} missing"
+    if name == "halt_sweep":  # the default threshold given explicitly is the same physics: the same episodes
+        at_default = [r for r in report["episodes"] if r["halt_N"] in (None, report["default_halt_N"])]
+        assert len({(r["jammed"], r["steps"], r["max_contact_force_N"]) for r in at_default}) == 1
