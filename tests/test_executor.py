@@ -132,6 +132,8 @@ def task(x):
     time.sleep(0.3)
     with open(RUNS, "a") as f:
         f.write(f"{x}\\n")
+    with open(RUNS.with_name("worker_pids"), "a") as f:
+        f.write(f"{os.getpid()}\\n")
     return {"task_key": str(x), "x": x}
 
 if __name__ == "__main__":
@@ -140,6 +142,18 @@ if __name__ == "__main__":
                              lambda row: True, 2, "driver")
     print(json.dumps([r["x"] for r in rows]))
 """
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie (exited, not yet reaped by its new parent) is gone too
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except OSError:
+        return False
 
 
 def kill_driver_then_rerun(tmp_path, kind: str, n: int, env=None, timeout=120) -> tuple[list[int], dict, dict]:
@@ -156,6 +170,14 @@ def kill_driver_then_rerun(tmp_path, kind: str, n: int, env=None, timeout=120) -
         time.sleep(0.05)
     first.send_signal(signal.SIGKILL)
     first.wait()
+    # The killed driver's local workers end on their own (Ray's workers belong to the cluster).
+    pids = {int(p) for p in (tmp_path / "worker_pids").read_text().split()} - {first.pid}
+    orphans = pids if kind == "local" else set()
+    deadline = time.monotonic() + 10
+    while orphans and time.monotonic() < deadline:
+        orphans = {pid for pid in orphans if _alive(pid)}
+        time.sleep(0.1)
+    assert not orphans, f"workers {sorted(orphans)} outlived their killed driver"
     before = read_log(log)
     second = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
     assert second.returncode == 0, second.stderr[-3000:]

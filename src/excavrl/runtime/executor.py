@@ -255,9 +255,23 @@ class LocalExecutor(Executor):
         _Pool(fn, tasks, done, min(workers, len(tasks)), start_method, fresh_process).run()
 
 
+DRIVER_WATCH_S = 1.0  # how often a worker checks that its driver is alive
+
+
+def _exit_when_orphaned(driver_pid: int) -> None:
+    """End this worker once its driver is gone (killed): the pipe alone does not tell, since
+    the other workers forked from the driver hold copies of its end, and a task or a send
+    into a full pipe could wait forever."""
+    while os.getppid() == driver_pid:
+        time.sleep(DRIVER_WATCH_S)
+    os._exit(0)
+
+
 def _worker_main(conn, fn, one_task: bool) -> None:
     """A local worker: receive (index, task), send (index, ok, value or exception, traceback)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the driver's: it stops the workers
+    threading.Thread(target=_exit_when_orphaned, args=(os.getppid(),), daemon=True,
+                     name="excavrl-driver-watch").start()
     while True:
         try:
             msg = conn.recv()
