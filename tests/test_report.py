@@ -36,6 +36,7 @@ from excavrl.report.stats import (
     cell_stats,
     iqm,
     iqm_ci,
+    jamming_free_difference,
     jamming_free_rate,
     paired_difference,
 )
@@ -243,6 +244,30 @@ def test_a_claim_fails_when_the_data_contradict_it(claim, overrides):
     assert claims[claim]["verdict"] == FAILS, claims[claim]["measured"]
     others = {0, 1, 2, 3, 4, 5, 6} - {claim} - ({6} if claim == 3 else set())  # IQL's force also moves claim 6
     assert all(claims[i]["verdict"].startswith("holds") for i in others), {i: claims[i]["verdict"] for i in others}
+
+
+def test_claim_6_is_undecided_on_few_trials_or_within_its_band():
+    few = _claims(make_results(n=1))  # 5 terrains x 1-2 trials pooled: under 10 a side for the demonstrations
+    assert few[6]["verdict"] == INCONCLUSIVE and "under 10 trials a side" in few[6]["measured"]
+    # IQL pushes as hard as the demonstrations: the curves agree within the band, nothing to decide.
+    same = _claims(make_results({(None, m): {"fmax": GOOD["demos_scripted"]["fmax"]}
+                                 for m in ("iql", "iql_finetuned")}))
+    assert same[6]["verdict"] != FAILS, same[6]["measured"]
+
+
+def test_the_jamming_free_band_covers_the_true_difference_and_narrows_with_trials():
+    rng = np.random.default_rng(3)
+
+    def trials(n, mean):
+        return [{"max_contact_force_N": float(f), "jammed": False, "terrain": "t"} for f in rng.normal(mean, 5, n)]
+
+    grid = np.linspace(30, 70, 41)
+    diff, band = jamming_free_difference(trials(200, 50), trials(200, 50), grid)
+    assert np.all(np.abs(diff) <= band)  # the same distribution: zero inside the band everywhere
+    _, wide = jamming_free_difference(trials(10, 50), trials(10, 50), grid)
+    assert wide > 2 * band
+    diff, band = jamming_free_difference(trials(200, 45), trials(200, 55), grid)
+    assert (diff - band > 0).any() and not (diff + band < 0).any()  # lower forces: clearly above, never below
 
 
 def test_claim_thresholds_at_the_boundary():

@@ -59,7 +59,15 @@ import numpy as np
 
 from ..runtime.files import write_atomic
 from . import figures as fg
-from .stats import BOOT_SEED, N_BOOT, all_cell_stats, jamming_free_rate, paired_difference, pooled_trials, wilson_ci
+from .stats import (
+    BOOT_SEED,
+    N_BOOT,
+    all_cell_stats,
+    jamming_free_difference,
+    paired_difference,
+    pooled_trials,
+    wilson_ci,
+)
 from .tables import table2, table3, table4, write_table
 
 RESULTS_FILE = "results.json"
@@ -429,19 +437,26 @@ def claim_jamming_free(results: dict, stats: dict) -> dict:
                 continue
             # The curves only change at observed maximum forces: checking there checks every limit.
             grid = np.unique([t["max_contact_force_N"] for t in p + d])
-            diff = jamming_free_rate(p, grid) - jamming_free_rate(d, grid)
-            ok = bool((diff >= 0).all() and (diff > 0).any())
-            outcomes.append(WIN if ok else LOSS)
-            worst = int(np.argmin(diff))
-            if ok:
-                found = f"at or above everywhere, largest margin {diff.max():+.2f}"
-            elif (diff < 0).any():
-                found = f"below at {int((diff < 0).sum())} limits (worst {diff[worst]:+.2f} at {grid[worst]:.1f} N)"
+            diff, band = jamming_free_difference(p, d, grid)
+            below, above = diff + band < 0, diff - band > 0
+            worst, best = int(np.argmin(diff)), int(np.argmax(diff))
+            head = f"{policy} vs {demo} (pooled over {len(both)} terrains, {len(p)} and {len(d)} trials): "
+            if min(len(p), len(d)) < MIN_RATE_TRIALS:
+                outcomes.append(OPEN)
+                parts.append(head + f"under {MIN_RATE_TRIALS} trials a side: {OPEN}")
+                continue
+            outcomes.append(LOSS if below.any() else WIN if above.any() else OPEN)
+            if below.any():
+                found = (f"below at {int(below.sum())} limits (worst {diff[worst]:+.2f} ± {band:.2f} "
+                         f"at {grid[worst]:.1f} N)")
+            elif above.any():
+                found = f"nowhere below, above at {int(above.sum())} limits (largest {diff[best]:+.2f} ± {band:.2f})"
             else:
-                found = "never above (the curves are equal)"
-            parts.append(f"{policy} vs {demo} (pooled over {len(both)} terrains, {len(grid)} limits): {found}")
+                found = f"within ± {band:.2f} of the demonstrations' everywhere"
+            parts.append(head + f"{found}: {outcomes[-1]}")
     return {"id": 6, "claim": "The jamming-free rate of the learned policies (IQL, fine-tuned IQL) is at or above "
-            "the demonstrations' at every force limit, and above at some (pooled over the training terrains).",
+            "the demonstrations' at every force limit, and above at some (pooled over the training terrains; "
+            "95% simultaneous bootstrap band of the difference).",
             "paper": "Fig. 'jamming-free rate vs maximum contact force allowed': RL policies above demonstrations.",
             "measured": "; ".join(parts) + ".", "verdict": _count_verdict(outcomes, len(outcomes))}
 
@@ -474,7 +489,7 @@ RESTS_ON = {
     5: "The success bar follows the demonstrators on each terrain (at most 0.8, the project's); 'no jam' "
        "on the unseen terrain needs >= 10 trials (the paper's trials per cell).",
     6: "Pooled over the training terrains where both were evaluated, compared at every observed maximum "
-       "force; no threshold of the project's.",
+       "force with one 95% band for the whole curve; >= 10 trials a side is the project's.",
 }
 
 

@@ -186,6 +186,33 @@ def jamming_free_rate(trials: Sequence[dict], thresholds: Sequence[float]) -> np
     return ((f[None, :] <= th[:, None]) & ok[None, :]).mean(axis=1)
 
 
+def jamming_free_difference(a: Sequence[dict], b: Sequence[dict], thresholds: Sequence[float], *,
+                            n_boot: int = N_BOOT, seed: int = BOOT_SEED,
+                            confidence: float = CONFIDENCE) -> tuple[np.ndarray, float]:
+    """The jamming-free rate of trials `a` minus that of `b` at each force limit, and the
+    half-width of a simultaneous `confidence` band around it: the quantile of the largest
+    deviation over all limits, over bootstrap resamples of each side's trials within each
+    terrain. One band for the whole curve, so reading it at many limits adds no false finds."""
+    th = np.asarray(thresholds, dtype=float)
+    diff = jamming_free_rate(a, th) - jamming_free_rate(b, th)
+    rng = np.random.default_rng(seed)
+
+    def strata(trials):
+        by: dict = {}
+        for t in trials:
+            by.setdefault(t.get("terrain"), []).append(t)
+        return list(by.values())
+
+    sa, sb = strata(a), strata(b)
+
+    def resample(groups):
+        return [g[i] for g in groups for i in rng.integers(0, len(g), len(g))]
+
+    deviation = np.array([np.max(np.abs(jamming_free_rate(resample(sa), th) - jamming_free_rate(resample(sb), th)
+                                        - diff)) for _ in range(n_boot)])
+    return diff, float(np.quantile(deviation, confidence))
+
+
 def pooled_trials(cells: dict[str, dict[str, dict]], terrains: Sequence[str], method: str) -> list[dict]:
     """Every trial of `method` on those of `terrains` where it was evaluated (cells as in results.json)."""
     return [tr for t in terrains if method in cells.get(t, {}) for tr in cells[t][method]["trials"]]
