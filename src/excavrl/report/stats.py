@@ -83,6 +83,21 @@ def _iqm_rows(x: np.ndarray) -> np.ndarray:
     return np.sort(x, axis=1)[:, cut:n - cut].mean(axis=1)
 
 
+def _strata(x: np.ndarray, groups: Sequence | None) -> tuple[list, list[np.ndarray]]:
+    """The distinct group labels in order of appearance, and each label's values."""
+    labels = [None] * x.size if groups is None else list(groups)
+    if len(labels) != x.size:
+        raise ValueError(f"groups has {len(labels)} labels for {x.size} values: one label per value is needed.")
+    order = list(dict.fromkeys(labels))
+    return order, [x[[i for i, g in enumerate(labels) if g == label]] for label in order]
+
+
+def _percentile_interval(stats: np.ndarray, confidence: float) -> tuple[float, float]:
+    alpha = 100.0 * (1.0 - confidence) / 2.0
+    low, high = np.percentile(stats, [alpha, 100.0 - alpha])
+    return float(low), float(high)
+
+
 def iqm_ci(values: Sequence[float], groups: Sequence | None = None, *, n_boot: int = N_BOOT,
            confidence: float = CONFIDENCE, seed: int = BOOT_SEED) -> tuple[float, float]:
     """Percentile bootstrap interval of the IQM, stratified like `bootstrap_ci` (training seeds,
@@ -90,21 +105,17 @@ def iqm_ci(values: Sequence[float], groups: Sequence | None = None, *, n_boot: i
     x = np.asarray(values, dtype=float)
     if x.size < 2:
         return float("nan"), float("nan")
-    labels = [None] * x.size if groups is None else list(groups)
-    order = list(dict.fromkeys(labels))
+    order, members = _strata(x, groups)
     rng = np.random.default_rng(seed)
     if len(order) < 2:
         stats = _iqm_rows(x[rng.integers(0, x.size, (n_boot, x.size))])
     else:
-        members = [x[[i for i, g in enumerate(labels) if g == label]] for label in order]
         stats = np.empty(n_boot)
         for k in range(n_boot):  # unequal seed sizes: one resample at a time
             drawn = rng.integers(0, len(members), len(members))
             stats[k] = iqm(np.concatenate([members[j][rng.integers(0, members[j].size, members[j].size)]
                                            for j in drawn]))
-    alpha = 100.0 * (1.0 - confidence) / 2.0
-    low, high = np.percentile(stats, [alpha, 100.0 - alpha])
-    return float(low), float(high)
+    return _percentile_interval(stats, confidence)
 
 
 def bootstrap_ci(values: Sequence[float], groups: Sequence | None = None, *, n_boot: int = N_BOOT,
@@ -124,10 +135,7 @@ def bootstrap_ci(values: Sequence[float], groups: Sequence | None = None, *, n_b
         raise ValueError(f"n_boot must be >= 1, got {n_boot}.")
     if x.size < 2:
         return float("nan"), float("nan"), f"none ({x.size} trial{'s' if x.size != 1 else ''})"
-    labels = [None] * x.size if groups is None else list(groups)
-    if len(labels) != x.size:
-        raise ValueError(f"groups has {len(labels)} labels for {x.size} values: one label per value is needed.")
-    order = list(dict.fromkeys(labels))
+    order, members = _strata(x, groups)
     rng = np.random.default_rng(seed)
     if len(order) < 2:
         means = x[rng.integers(0, x.size, (n_boot, x.size))].mean(axis=1)
@@ -136,7 +144,6 @@ def bootstrap_ci(values: Sequence[float], groups: Sequence | None = None, *, n_b
         else:
             method = "bootstrap over trials only (1 training seed: seed-to-seed variation not captured)"
     else:
-        members = [x[[i for i, g in enumerate(labels) if g == label]] for label in order]
         sizes = np.array([m.size for m in members])
         picks = rng.integers(0, len(members), (n_boot, len(members)))  # which seed fills each slot
         sums = np.empty((n_boot, len(members)))
@@ -145,9 +152,7 @@ def bootstrap_ci(values: Sequence[float], groups: Sequence | None = None, *, n_b
             sums = np.where(picks == k, sums_k, sums)
         means = sums.sum(axis=1) / sizes[picks].sum(axis=1)
         method = f"stratified bootstrap over {len(members)} training seeds, then trials within each"
-    alpha = 100.0 * (1.0 - confidence) / 2.0
-    low, high = np.percentile(means, [alpha, 100.0 - alpha])
-    return float(low), float(high), method
+    return (*_percentile_interval(means, confidence), method)
 
 
 def paired_difference(a: Sequence[dict], b: Sequence[dict], *, key: str = "return", skip_jammed: bool = False,
