@@ -436,15 +436,15 @@ def claim_jamming_free(results: dict, stats: dict) -> dict:
                 parts.append(f"{policy} vs {demo}: not measured")
                 continue
             # The curves only change at observed maximum forces: checking there checks every limit.
+            head = f"{policy} vs {demo} (pooled over {len(both)} terrains, {len(p)} and {len(d)} trials): "
+            if min(len(p), len(d)) < MIN_RATE_TRIALS:  # decided before any resampling
+                outcomes.append(OPEN)
+                parts.append(head + f"under {MIN_RATE_TRIALS} trials a side: {OPEN}")
+                continue
             grid = np.unique([t["max_contact_force_N"] for t in p + d])
             diff, band = jamming_free_difference(p, d, grid)
             below, above = diff + band < 0, diff - band > 0
             worst, best = int(np.argmin(diff)), int(np.argmax(diff))
-            head = f"{policy} vs {demo} (pooled over {len(both)} terrains, {len(p)} and {len(d)} trials): "
-            if min(len(p), len(d)) < MIN_RATE_TRIALS:
-                outcomes.append(OPEN)
-                parts.append(head + f"under {MIN_RATE_TRIALS} trials a side: {OPEN}")
-                continue
             outcomes.append(LOSS if below.any() else WIN if above.any() else OPEN)
             if below.any():
                 found = (f"below at {int(below.sum())} limits (worst {diff[worst]:+.2f} ± {band:.2f} "
