@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import os
 from contextlib import contextmanager
 from enum import Enum
-from pathlib import Path
 
 # Headless rendering by default (MuJoCo reads this when it is first imported).
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -15,14 +15,12 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from .checks import tables
+from .checks import commands as checks
 from .data.episodes import DEMO_SOURCES
 from .pipeline import commands
 from .pipeline.config import preset_names
 from .policies.baselines import POLICIES
 from .runtime.executor import EXECUTORS
-from .runtime.provenance import write_report_json
-from .terrains.select import one_terrain, select_terrains
 
 
 def _choices(name: str, values) -> type[Enum]:
@@ -66,6 +64,7 @@ JsonPath = Annotated[str | None, _opt("Write the report here.", "--json")]
 SceneOverrides = Annotated[list[str] | None, _opt(
     "Override a scene field, FIELD=VALUE (repeatable), e.g. --scene timestep_s=0.001.")]
 Policy = Annotated[PolicyName, _opt("The policy that drives the bucket.")]
+Seed = Annotated[int, _opt("Episode seed.")]
 
 
 def _fail(exc: Exception) -> None:
@@ -93,23 +92,20 @@ def _run(kind: ExecutorKind | None, address: str | None):
         yield ex
 
 
-def _show(*items, json_path: str | None = None, report: dict | None = None) -> None:
-    """Print each table or line (a list: each of its items); with `json_path`, write `report` there
-    with the versions (when given) and say so."""
+def _show(*items, json_path: str | None = None) -> None:
+    """Print each table or line (a list: each of its items), then where the report went."""
     for item in items:
         for x in item if isinstance(item, list) else [item]:
             console.print(x)
-    if json_path and report is not None:
-        write_report_json(json_path, report)
     if json_path:
         console.print(f"wrote {json_path}")
 
 
 @app.callback()
 def _user_terrains(spec: Annotated[str | None, _opt(
-        "A TOML file with \\[terrains.<id>] tables (the fields of TerrainSpec, as in a reproduce --config): the "
-        "command, its worker processes included, runs with those terrains too, e.g. `excavrl --spec rocks.toml "
-        "bench beds --terrain my_rocks`.", "--spec")] = None) -> None:
+        "A TOML file with \\[terrains.<id>] tables (TerrainSpec's fields): the command, its workers included, can "
+        "use those terrains, e.g. `excavrl --spec rocks.toml bench beds --terrain my_rocks`.", "--spec")] = None
+) -> None:
     from .pipeline.config import register_terrain_file
 
     if spec is not None:
@@ -119,17 +115,10 @@ def _user_terrains(spec: Annotated[str | None, _opt(
 
 @app.command()
 def terrains(spec: Annotated[str | None, _opt(
-        "A TOML file with \\[terrains.<id>] tables (the fields of TerrainSpec, as in a reproduce --config): validate "
-        "them and list them with the built-in terrains.")] = None) -> None:
+        "A TOML file with \\[terrains.<id>] tables: validate them and list them too.")] = None) -> None:
     """List the terrain specs."""
-    from .pipeline.config import register_terrain_file
-    from .terrains.select import terrain_table
-
-    if spec is not None:
-        with _errors():
-            names = register_terrain_file(spec)
-        console.print(f"{spec}: {len(names)} valid terrain(s): {', '.join(names)}")
-    _show(terrain_table())
+    with _errors():
+        _show(commands.list_terrains(spec))
 
 
 @app.command("check-sim")
@@ -142,21 +131,14 @@ def check_sim_cmd(
                                         "phenomenon before and after, with 95% intervals.")] = None,
 ) -> None:
     """Measure the testbed's phenomena and stability per terrain."""
-    from .checks.check_sim import check_sim
-    from .runtime.parallel import default_workers
-
     with _run(executor, address):
-        if episodes < 1 or random_episodes < 0:
-            raise ValueError("--episodes must be >= 1 and --random-episodes >= 0.")
-        report = check_sim(select_terrains(terrain), episodes, random_episodes, workers or default_workers(),
-                           json_path, compare)
-    _show(tables.check_sim_tables(report, episodes), json_path=json_path)
+        _, lines = checks.check_sim(terrain, episodes, random_episodes, workers, json_path, compare)
+    _show(lines, json_path=json_path)
 
 
 @bench_app.command("sim")
 def bench_sim_cmd(
-    episodes: Annotated[int, _opt("Scripted episodes per terrain.")] = 3,
-    terrain: Terrains = "all",
+    episodes: Annotated[int, _opt("Scripted episodes per terrain.")] = 3, terrain: Terrains = "all",
     workers: Annotated[int, _opt("Terrains measured at once (1: each alone, the cleanest timing).")] = 1,
     executor: Executor = None, address: Address = None, json_path: JsonPath = None,
     compare: Annotated[str | None, _opt("An earlier `bench sim --json` report (same hardware): print its factors "
@@ -164,70 +146,46 @@ def bench_sim_cmd(
     scene: SceneOverrides = None,
 ) -> None:
     """Real-time factor per terrain on one core, time split and peak memory."""
-    from .checks.bench_beds import parse_overrides
-    from .checks.bench_sim import bench_sim
-
     with _run(executor, address):
-        if workers < 1:
-            raise ValueError(f"--workers {workers}: give 1 or more.")
-        report = bench_sim(select_terrains(terrain), episodes, json_path, workers, compare=compare,
-                           scene_overrides=parse_overrides(scene))
-    _show(tables.bench_sim_tables(report), json_path=json_path)
+        _, lines = checks.bench_sim(terrain, episodes, workers, json_path, compare, scene)
+    _show(lines, json_path=json_path)
 
 
 @bench_app.command("beds")
 def bench_beds_cmd(
-    terrain: Annotated[str, _opt("Terrain ids (comma list), 'training' or 'all'. The continua among them have no "
-                                 "beds: skipped.")] = "all",
+    terrain: Annotated[str, _opt("Terrain ids (comma list), 'training' or 'all'; continua are skipped.")] = "all",
     scene: SceneOverrides = None,
-    still_seconds: Annotated[float, _opt("Seconds the settled bed is left alone.")] = 0.5,
-    json_path: JsonPath = None,
+    still_seconds: Annotated[float, _opt("Seconds the settled bed is left alone.")] = 0.5, json_path: JsonPath = None,
 ) -> None:
     """Settling cost per bed, and whether a settled bed stays at rest under the episode physics."""
-    from .checks.bench_beds import bench_beds, parse_overrides
-
     with _errors():
-        if not still_seconds > 0:
-            raise ValueError(f"--still-seconds={still_seconds} is invalid: it must be > 0.")
-        report = bench_beds(select_terrains(terrain), json_path, parse_overrides(scene), still_seconds)
-    _show(tables.bench_beds_table(report, still_seconds), json_path=json_path)
+        _, lines = checks.bench_beds(terrain, scene, still_seconds, json_path)
+    _show(lines, json_path=json_path)
 
 
 @bench_app.command("train")
 def bench_train_cmd(threads: Annotated[int, _opt("torch threads.")] = 2, json_path: JsonPath = None) -> None:
     """IQL gradient updates per second (batch 256) and GFLOP/s against the host's measured matmul peak."""
-    from .checks.bench_train import bench_train
-
-    report = bench_train(threads=threads)
-    _show(tables.bench_train_lines(report, threads), json_path=json_path, report=report)
+    with _errors():
+        _, lines = checks.bench_train(threads, json_path)
+    _show(lines, json_path=json_path)
 
 
 @app.command()
 def render(
     terrain: OneTerrain = "marble_chips", policy: Policy = PolicyName.scripted,
     out: Annotated[str, _opt(".png filmstrip, .mp4 video, or a folder of PNGs.")] = "penetration.png",
-    seed: Annotated[int, _opt("Episode seed.")] = 0,
-    steps: Annotated[int, _opt("Stop after this many agent steps (0: whole episode).")] = 0,
+    seed: Seed = 0, steps: Annotated[int, _opt("Stop after this many agent steps (0: whole episode).")] = 0,
     frames: Annotated[int, _opt("Frames in a .png filmstrip.")] = 6,
 ) -> None:
     """Render one penetration."""
-    from .policies.render import render_episode
-
     with _errors():
-        if steps < 0 or frames < 1:
-            raise ValueError("--steps must be >= 0 and --frames >= 1.")
-        r = render_episode(one_terrain(terrain), policy.value, out, seed, max_steps=steps or None, n_strip=frames)
-    console.print(f"wrote {r['out']} ({r['frames']} frames; success={r['success']} jammed={r['jammed']} "
-                  f"steps={r['steps']})")
+        _show(commands.render(terrain, policy.value, out, seed, steps, frames))
 
 
 @app.command()
-def episode(terrain: OneTerrain = "sand", policy: Policy = PolicyName.scripted,
-            seed: Annotated[int, _opt("Episode seed.")] = 0) -> None:
+def episode(terrain: OneTerrain = "sand", policy: Policy = PolicyName.scripted, seed: Seed = 0) -> None:
     """Run one episode and print its summary as JSON (the quickest smoke test)."""
-    import json
-
-
     with _errors():
         result = commands.episode_summary(terrain, policy.value, seed)
     console.print_json(json.dumps(result))
@@ -257,15 +215,11 @@ def collect(
 def teleop(terrain: OneTerrain = "sand", episodes: Annotated[int, _opt("Episodes to drive.")] = 1,
            data_dir: DataDir = None) -> None:
     """Drive the bucket yourself in the MuJoCo viewer (keys: see `excavrl.data.teleop`)."""
-    from .data.store import as_data_dir
     from .data.teleop import __doc__ as keys_doc
-    from .data.teleop import run_teleop
 
     console.print(keys_doc.split("\n\n")[1])
     with _errors():
-        paths = run_teleop(one_terrain(terrain), episodes, as_data_dir(data_dir))
-    console.print(f"saved {len(paths)} episodes; build the datasets with `excavrl collect --terrain {terrain} "
-                  "--source teleop --episodes 0`")
+        _show(commands.teleop(terrain, episodes, data_dir))
 
 
 @app.command("import")
@@ -276,47 +230,27 @@ def import_cmd(
     data_dir: DataDir = None,
 ) -> None:
     """Import logs of a real robot into the datasets (validated first; nothing written on error)."""
-    from .data.importer import import_logs
-    from .data.store import as_data_dir
-    from .runtime.files import require_path
-
     with _errors():
-        for path in paths:
-            require_path(path, "LOG", "Give the CSV or NPZ files of the robot's logs (docs/data.md).")
-        result = import_logs(paths, one_terrain(terrain), as_data_dir(data_dir), clip_params=clip_params)
-    _show([f"[yellow]warning:[/yellow] {w}" for w in result.warnings],
-          f"imported {len(result.episodes)} episodes from {len(result.files)} files; "
-          f"datasets: {', '.join(result.datasets)}")
+        _show(commands.import_robot_logs(paths, terrain, clip_params, data_dir))
 
 
 @data_app.command("summary")
-def data_summary(
-    data_dir: DataDir = None,
-    out: Annotated[str | None, _opt("Where summary.json and the plots go (default: <data>/summary).")] = None,
-) -> None:
+def data_summary(data_dir: DataDir = None, out: Annotated[str | None, _opt(
+        "Where summary.json and the plots go (default: <data>/summary).")] = None) -> None:
     """Per-dataset statistics (JSON) and plots (PNG)."""
-    from .data.summary import summarize, summary_table
-
     with _errors():
-        dd = commands.data_folder(data_dir, must_exist=True)
-        report = summarize(dd, Path(out) if out else Path(dd.root) / "summary",
-                           progress=lambda ds: console.print(f"reading {ds}"))
-    _show(summary_table(report))
+        _show(commands.data_summary(data_dir, out, progress=lambda ds: console.print(f"reading {ds}")))
 
 
 @data_app.command("check-extraction")
 def data_check_extraction(
-    terrain: Terrains = "sand,wood_blocks",
-    episodes: Annotated[int, _opt("Simulated-operator episodes per terrain.")] = 20,
-    workers: Workers = 0, executor: Executor = None, address: Address = None, json_path: JsonPath = None,
+    terrain: Terrains = "sand,wood_blocks", episodes: Annotated[int, _opt("Simulated-operator episodes per terrain.")]
+    = 20, workers: Workers = 0, executor: Executor = None, address: Address = None, json_path: JsonPath = None,
 ) -> None:
     """Replay extracted teleoperation actions on the same beds; report the bucket-path error."""
-    from .data.collect import check_extraction
-    from .runtime.parallel import default_workers
-
     with _run(executor, address):
-        report = check_extraction(select_terrains(terrain), episodes, workers or default_workers())
-    _show(tables.extraction_table(report), json_path=json_path, report=report)
+        _, lines = checks.check_extraction(terrain, episodes, workers, json_path)
+    _show(lines, json_path=json_path)
 
 
 @data_app.command("compare-sources")
@@ -326,13 +260,9 @@ def data_compare_sources(
     workers: Workers = 0, executor: Executor = None, address: Address = None, json_path: JsonPath = None,
 ) -> None:
     """Scripted and simulated teleop demonstrators on the same beds: paired return difference."""
-    from .checks.demonstrators import compare_sources
-    from .runtime.parallel import default_workers
-
     with _run(executor, address):
-        report = compare_sources(select_terrains(terrain), episodes, workers or default_workers(),
-                                 log_path=None if json_path is None else json_path + ".episodes.jsonl")
-    _show(tables.compare_sources_table(report, episodes), json_path=json_path, report=report)
+        _, lines = checks.compare_sources(terrain, episodes, workers, json_path)
+    _show(lines, json_path=json_path)
 
 
 @app.command()
@@ -356,16 +286,12 @@ def reproduce(
         "numbers) instead of computing them again.", "--reuse-other-code")] = False,
 ) -> None:
     """Reproduce the paper in simulation: datasets, encoders, BC/IQL, fine-tuning, evaluation, report."""
-    from .pipeline.config import load_config, preset_path
-
     with _errors():
-        cfg = load_config(config or preset_path(preset.value), set_ or ())
-        out = out or str(Path("runs") / cfg.preset)
+        cfg, out = commands.reproduce_config(preset.value, config, set_, out, workers)
         if plan or summarize:
             return _show(commands.wall_time_plan(out, workers) if plan else commands.evaluation_summary(out))
     with _run(executor, address):
-        report, wall = commands.reproduce(cfg, out, workers, reuse_other_code, log=console.print)
-    _show(commands.claims_table(report, preset.value), f"wall time {wall:.0f} s; report: {Path(out) / 'report.html'}")
+        _show(commands.reproduce(cfg, out, workers, reuse_other_code, log=console.print))
 
 
 @app.command("train-encoders")

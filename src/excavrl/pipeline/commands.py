@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from ..data.episodes import DEMO_SOURCES
+from ..runtime import arguments
 from ..runtime.files import require_path, write_json_atomic
 from ..runtime.parallel import default_workers
 from ..runtime.provenance import CPUShare, versions
@@ -61,6 +62,13 @@ def collect_demonstrations(terrain: str, sources: tuple[str, ...], episodes: int
     (with `wall_time_s`) is written to `json_path` with throughput and versions."""
     from ..data.collect import CollectionRequest, collect, paper_requests
 
+    arguments.count(episodes, "--episodes", low=0)
+    if not 0 <= seed <= arguments.MAX_EPISODES - episodes:
+        raise ValueError(f"--seed {seed} --episodes {episodes}: a dataset's seeds run from seed to seed + episodes - "
+                         f"1 inside a range of {arguments.MAX_EPISODES:,} (beyond it they are another source's "
+                         f"beds); give a seed from 0 to {arguments.MAX_EPISODES - episodes:,}.")
+    arguments.workers(workers)
+    arguments.output_file(json_path, "--json")
     requests = (paper_requests(seed) if paper else
                 [CollectionRequest(t, s, episodes, seed) for t in select_terrains(terrain) for s in sources])
     t0, share = time.perf_counter(), CPUShare()
@@ -85,6 +93,8 @@ def train_encoders_run(terrain: str, steps: int, out: str, data_dir: str | None)
     """`excavrl train-encoders`: the two LSTM VAEs on the demonstrations of `terrain`, then frozen."""
     from ..learning import EncoderConfig, train_encoders
 
+    arguments.count(steps, "--steps", high=arguments.MAX_UPDATES)
+    arguments.output_folder(out, "--out")
     set_torch_threads()
     train_encoders(demonstrations(terrain, data_dir), out, EncoderConfig(steps=steps), progress=True)
 
@@ -94,6 +104,9 @@ def train_policy(algo: str, terrain: str, steps: int, seed: int, encoders: str, 
     """`excavrl train`: IQL or BC on the demonstrations of the terrains `terrain` names."""
     from ..learning import BCConfig, IQLConfig, load_encoders, train_bc, train_iql
 
+    arguments.count(steps, "--steps", high=arguments.MAX_UPDATES)
+    arguments.seed(seed)
+    arguments.output_folder(out, "--out")
     set_torch_threads()
     eps = demonstrations(terrain, data_dir)
     enc = load_encoders(require_path(encoders, "--encoders", "Train them first (`excavrl train-encoders --out RUN`) "
@@ -115,6 +128,10 @@ def finetune_policy(policy: str, out: str, terrain: str, rounds: int, demos: int
 
     require_path(policy, "--policy", "Give an IQL run or checkpoint folder (from `excavrl train --algo iql`).")
     one_terrain(terrain)
+    arguments.count(rounds, "--rounds", high=100_000)
+    arguments.count(demos, "--demos", high=100_000)
+    arguments.seed(seed)
+    arguments.output_folder(out, "--out")
     agent, enc, meta = load_agent(policy)
     known = set(meta.get("z_demo_by_terrain") or {})
     dd = data_folder(data_dir)
@@ -136,6 +153,9 @@ def evaluate_policy(policy: str, terrain: str, episodes: int, workers: int, data
     from .policies import policy_spec
 
     one_terrain(terrain)
+    arguments.count(episodes, "--episodes")
+    arguments.workers(workers)
+    arguments.output_file(json_path, "--json")
     spec = policy_spec(policy, terrain, data_dir)
     trials = evaluate(terrain, spec, eval_seeds(episodes), workers or default_workers())
     stats = cell_stats(trials)
@@ -155,20 +175,33 @@ def episode_summary(terrain: str, policy: str, seed: int) -> dict:
     from ..policies.rollout import run_episode
 
     one_terrain(terrain)
+    arguments.seed(seed)
     pol = make_policy(policy)
     result = run_episode(gym.make("excavrl/Penetration-v0", terrain=terrain), pol, seed).to_dict()
     result.pop("depth_trace_m")
     return result
 
 
-def reproduce(cfg, out: str, workers: int, reuse_other_code: bool, log) -> tuple[dict, float]:
-    """`excavrl reproduce`: the run of `cfg` in `out` (resumes); (its report, wall time in s)."""
+def reproduce_config(preset: str, config: str | None, overrides, out: str | None, workers: int):
+    """`excavrl reproduce`'s config (a shipped preset, or a TOML file, with KEY=VALUE overrides)
+    and run folder (default runs/<preset>), checked before anything runs: (config, out)."""
+    from .config import load_config, preset_path
+
+    cfg = load_config(config or preset_path(preset), overrides or ())
+    arguments.workers(workers)
+    return cfg, str(arguments.output_folder(out or Path("runs") / cfg.preset, "--out"))
+
+
+def reproduce(cfg, out: str, workers: int, reuse_other_code: bool, log) -> list:
+    """`excavrl reproduce`: the run of `cfg` in `out` (resumes); its claims table and wall time."""
     from .reproduce import Pipeline
 
     set_torch_threads()
     try:
         pipe = Pipeline(cfg, Path(out), workers or default_workers(), log=log, reuse_other_code=reuse_other_code)
-        return pipe.run(), pipe.wall.get("total", 0)
+        report = pipe.run()
+        return [claims_table(report, cfg.preset),
+                f"wall time {pipe.wall.get('total', 0):.0f} s; report: {Path(out) / 'report.html'}"]
     except OSError as exc:
         if exc.errno == errno.ENOSPC:
             raise OSError(f"{exc}. The disk holding {out} is full: free some space, then run the same command "
@@ -245,3 +278,67 @@ def wall_time_plan(out: str, workers: int) -> list:
 def summary_json(report: dict) -> str:
     """A report's scalars as JSON (what `excavrl evaluate` prints)."""
     return json.dumps({k: v for k, v in report.items() if not isinstance(v, list)}, default=str)
+
+
+def list_terrains(spec: str | None) -> list:
+    """`excavrl terrains`: the terrain table, with the user terrains of `spec` (validated) in it."""
+    from ..terrains.select import terrain_table
+    from .config import register_terrain_file
+
+    lines = []
+    if spec is not None:
+        names = register_terrain_file(spec)
+        lines.append(f"{spec}: {len(names)} valid terrain(s): {', '.join(names)}")
+    return [*lines, terrain_table()]
+
+
+def render(terrain: str, policy: str, out: str, seed: int, steps: int, frames: int) -> str:
+    """`excavrl render`: one penetration as a .png filmstrip, an .mp4 or a folder of PNGs."""
+    from ..policies.render import render_episode
+
+    one_terrain(terrain)
+    arguments.seed(seed)
+    arguments.count(steps, "--steps", low=0)
+    arguments.count(frames, "--frames", high=1000)
+    if Path(out).suffix.lower() in (".png", ".mp4"):
+        arguments.output_file(out, "--out")
+    else:
+        arguments.output_folder(out, "--out")
+    r = render_episode(terrain, policy, out, seed, max_steps=steps or None, n_strip=frames)
+    return (f"wrote {r['out']} ({r['frames']} frames; success={r['success']} jammed={r['jammed']} "
+            f"steps={r['steps']})")
+
+
+def teleop(terrain: str, episodes: int, data_dir: str | None) -> str:
+    """`excavrl teleop`: drive `episodes` episodes in the MuJoCo viewer, staged as teleop demos."""
+    from ..data.teleop import run_teleop
+
+    one_terrain(terrain)
+    arguments.count(episodes, "--episodes", high=1000)
+    paths = run_teleop(terrain, episodes, data_folder(data_dir))
+    return (f"saved {len(paths)} episodes; build the datasets with `excavrl collect --terrain {terrain} "
+            "--source teleop --episodes 0`")
+
+
+def import_robot_logs(paths: list[str], terrain: str, clip_params: bool, data_dir: str | None) -> list:
+    """`excavrl import`: robot logs into the datasets (every log validated before anything is written)."""
+    from ..data.importer import import_logs
+
+    one_terrain(terrain)
+    if not paths:
+        raise ValueError("Give one or more CSV or NPZ robot logs (docs/data.md).")
+    for path in paths:
+        require_path(path, "LOG", "Give the CSV or NPZ files of the robot's logs (docs/data.md).")
+    result = import_logs(paths, terrain, data_folder(data_dir), clip_params=clip_params)
+    return [*[f"[yellow]warning:[/yellow] {w}" for w in result.warnings],
+            f"imported {len(result.episodes)} episodes from {len(result.files)} files; "
+            f"datasets: {', '.join(result.datasets)}"]
+
+
+def data_summary(data_dir: str | None, out: str | None, progress=None):
+    """`excavrl data summary`: per-dataset statistics (summary.json) and plots, as a table."""
+    from ..data.summary import summarize, summary_table
+
+    dd = data_folder(data_dir, must_exist=True)
+    folder = arguments.output_folder(out if out else Path(dd.root) / "summary", "--out")
+    return summary_table(summarize(dd, folder, progress=progress))

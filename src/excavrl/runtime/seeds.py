@@ -11,6 +11,7 @@ never overlap, so no two uses of the testbed share a bed and first contact point
 
 from __future__ import annotations
 
+SEED_RANGE_WIDTH = 1_000_000  # the bases below are this far apart
 SCRIPTED_SEED_BASE = 0
 TELEOP_SEED_BASE = 1_000_000  # the simulated operator
 HUMAN_TELEOP_SEED_BASE = 2_000_000
