@@ -54,22 +54,16 @@ OneTerrain = Annotated[str, _opt("Terrain id (`excavrl terrains` lists them).")]
 DataDir = Annotated[str | None, _opt("Data folder (default: $EXCAVRL_DATA_DIR, else the user data folder).")]
 Workers = Annotated[int, _opt("Tasks at once (default: the CPUs this process may use; with --executor ray, the "
                               "cluster's CPUs).")]
-Executor = Annotated[ExecutorKind | None, _opt(
-    "Where the tasks run: local (worker processes here) | ray (a Ray cluster; needs excavrl\\[ray]). Default: "
-    "$EXCAVRL_EXECUTOR, else local.", "--executor")]
-Address = Annotated[str | None, _opt(
-    "With --executor ray: the cluster's head, HOST:PORT, or 'auto' (this node's cluster). Default: $RAY_ADDRESS, "
-    "else a new cluster on the local machine.", "--address")]
+Executor = Annotated[ExecutorKind | None, _opt("Where tasks run: local (worker processes here) | ray (needs "
+                                                "excavrl\\[ray]). Default: $EXCAVRL_EXECUTOR, else local.",
+                                                "--executor")]
+Address = Annotated[str | None, _opt("With --executor ray: the head, HOST:PORT or 'auto'. Default: $RAY_ADDRESS, else "
+                                     "a new local cluster.", "--address")]
 JsonPath = Annotated[str | None, _opt("Write the report here.", "--json")]
 SceneOverrides = Annotated[list[str] | None, _opt(
     "Override a scene field, FIELD=VALUE (repeatable), e.g. --scene timestep_s=0.001.")]
 Policy = Annotated[PolicyName, _opt("The policy that drives the bucket.")]
 Seed = Annotated[int, _opt("Episode seed.")]
-
-
-def _fail(exc: Exception) -> None:
-    console.print(f"[red]error:[/red] {escape(str(exc))}")  # a message's [brackets] are not markup
-    raise typer.Exit(2)
 
 
 @contextmanager
@@ -80,7 +74,8 @@ def _errors():
     try:
         yield
     except (ValueError, OSError, RuntimeError, DataError) as exc:  # WorkerDied and ExecutorError among them
-        _fail(exc)
+        console.print(f"[red]error:[/red] {escape(str(exc))}")  # a message's [brackets] are not markup
+        raise typer.Exit(2) from None
 
 
 @contextmanager
