@@ -137,6 +137,45 @@ def test_finetune_appends_episodes_and_trains_with_a_constant_actor_lr(iql_run, 
         finetune(agent, collect, episodes, "soft", tmp_path, cfg, encoders=encoders)
 
 
+def test_the_same_finetuning_run_again_after_a_kill_ends_as_an_uninterrupted_one(iql_run, episodes, tmp_path):
+    """Fine-tuning does not resume: the same one again in its folder starts over (a killed run's
+    checkpoints were refused before); another fine-tuning in that folder is still refused."""
+    from excavrl.learning import checkpoint as ckpt
+
+    _, out = iql_run
+    cfg = FinetuneConfig(rounds=2, episodes_per_round=1, log_every=5)
+
+    def collector(die_in_round: int | None = None):
+        calls = [0]
+
+        def collect(policy: Policy, n: int):
+            calls[0] += 1
+            if calls[0] == die_in_round:
+                raise KeyboardInterrupt  # the kill, after round 1 wrote its checkpoint
+            new = synthetic_episodes(n, ("soft",), length=10, seed=100 + calls[0], source="scripted")
+            return [dataclasses.replace(ep, source="policy") for ep in new]
+        return collect
+
+    def run(folder, collect):
+        agent, enc, _ = load_agent(out)
+        return finetune(agent, collect, episodes, "soft", folder, cfg, encoders=enc)
+
+    reference = run(tmp_path / "a", collector())
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "b", collector(die_in_round=2))
+    assert ckpt.checkpoints(tmp_path / "b")  # what the killed run left
+    again = run(tmp_path / "b", collector())
+    (ta, _), (tb, _) = ckpt.read_checkpoint(reference.checkpoint), ckpt.read_checkpoint(again.checkpoint)
+    assert sorted(ta) == sorted(tb) and all(torch.equal(ta[k], tb[k]) for k in ta)
+    steps = [[p.name for _, p in ckpt.checkpoints(tmp_path / d)] for d in "ab"]
+    assert steps[0] == steps[1]
+    assert (tmp_path / "b" / "rounds.csv").read_text() == (tmp_path / "a" / "rounds.csv").read_text()
+    run(tmp_path / "b", collector())  # a finished one too
+    other, enc, _ = load_agent(reference.checkpoint)  # another starting policy: not mixed in
+    with pytest.raises(ValueError, match="already holds checkpoints of another fine-tuning"):
+        finetune(other, collector(), episodes, "soft", tmp_path / "b", cfg, encoders=enc)
+
+
 def test_policy_observation_shape_is_checked(iql_run):
     _, out = iql_run
     with pytest.raises(ValueError, match=r"observation has shape \(22,\), expected \(9,\)"):

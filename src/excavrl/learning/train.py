@@ -100,6 +100,22 @@ def _write_config(out_dir: Path, config: dict, resume: bool) -> None:
     write_json_atomic(path, config)
 
 
+def _read_config(out_dir: Path) -> dict | None:
+    """The run's config.json, or None where it is missing or unreadable."""
+    try:
+        return json.loads((out_dir / "config.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _weights_fingerprint(agent: Agent) -> str:
+    """sha256 of an agent's network weights: names the policy a fine-tuning starts from."""
+    parts: list[str | bytes] = []
+    for name, t in sorted(ckpt.module_tensors(agent.modules()).items()):
+        parts += [name, t.numpy().tobytes()]
+    return short_hash(*parts)
+
+
 def _clear_run(out_dir: Path) -> None:
     import shutil
 
@@ -428,9 +444,6 @@ def finetune(agent: IQLAgent, collect: Callable[[Policy, int], list[Episode]], e
     if not isinstance(agent, IQLAgent):
         raise TypeError(f"finetune: expected an IQLAgent, got {type(agent).__name__}.")
     out_dir = Path(out_dir)
-    if ckpt.checkpoints(out_dir):
-        raise ValueError(f"finetune: {out_dir} already holds checkpoints (fine-tuning does not resume, and would "
-                         "mix them with its own); give it a new folder.")
     episodes = list(episodes)
     names = observation_names(encoders)
     if agent.obs_names != names:
@@ -440,7 +453,14 @@ def finetune(agent: IQLAgent, collect: Callable[[Policy, int], list[Episode]], e
     buffer = ReplayBuffer(data, agent.obs_norm, agent.reward_scale, seed=cfg.seed)
     z_demo = _policy_z_demo(encoders, episodes, terrain, seed=agent.cfg.seed)
     config = {"finetune": to_json(cfg), "terrain": terrain, "offline_data": _episode_summary(episodes),
-              "start_step": agent.step}
+              "start_step": agent.step, "start_weights": _weights_fingerprint(agent)}
+    if ckpt.checkpoints(out_dir):
+        # Fine-tuning does not resume (its online episodes are not kept): the same fine-tuning
+        # again (killed, or finished) starts over; another one is refused rather than mixed in.
+        if _read_config(out_dir) != json.loads(json.dumps(config)):
+            raise ValueError(f"finetune: {out_dir} already holds checkpoints of another fine-tuning (its config.json "
+                             "differs); give it a new folder.")
+        _clear_run(out_dir)
     _write_config(out_dir, config, resume=False)
     agent.start_finetuning(cfg.actor_lr)
     policy = Policy(agent, encoders, z_demo, stochastic=cfg.explore)
