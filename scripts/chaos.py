@@ -8,7 +8,8 @@ each followed by a rerun; and damaged files between runs.
 Every job runs as `python -m excavrl.cli ...` in a process group of its own. First an
 uninterrupted reference of each job, in its own folder. Then, per job, a chain in a fresh
 folder: the job is started and its process group SIGKILLed at a moment drawn uniformly
-from (0, the reference's wall time), seeded; started again in the same folder and killed
+from (0, the reference's wall time), seeded (the shortest uninterrupted run's, once a
+chain's first attempt ran to the end); started again in the same folder and killed
 again at a fresh moment, ...; once the job's kills are spent, run to completion. An
 attempt that finishes before its moment ends the chain (a resumed job has less left to
 do); the job's remaining kills go to a new chain. After each kill: no orphan process
@@ -16,19 +17,22 @@ do); the job's remaining kills go to a new chain. After each kill: no orphan pro
 opens. After the final run: the same again, and the folder is identical to the reference:
 
 * datasets: the arrays and attributes of every Minari HDF5 file and staged `.npz`
-  episode, not their bytes (zip members carry their write time, HDF5 files their layout
-  history);
+  episode, read back, so a difference is named by its field; a file of equal contents
+  but other bytes (an HDF5 layout is not part of the data) is listed, not failed;
 * weights: every tensor of every `.safetensors` file, bit for bit;
 * JSON, JSON lines and CSV files parsed, every field equal except `IGNORED` below (wall
-  times, CPU shares, what a resumed run reports about itself), and paths of the run
-  folder written as `<run>`; the set of files equal (temporary files and the
-  hidden builds `data` does not point at aside, reported as leftovers).
+  times, CPU shares, what a resumed run reports about itself), each run's folders
+  written as `<job>`; the set of files equal (temporary files, hidden builds `data` does
+  not point at, and files set aside as corrupt are left out and reported as leftovers).
+  Pictures and rendered text (PNG, HTML, Markdown) are not compared: they show the
+  numbers compared here and the wall times that differ.
 
 Corrupt mode: copies of the finished references, in each one file the project reads
 damaged (truncated, or bytes flipped), then the job or a command that reads the file is
-run. It passes on exit 0 with outputs identical to the reference (an automatic repair), or
-on a non-zero exit whose output holds an `error:` line and no traceback (a clear error);
-exit 0 with other outputs, or a traceback, fails.
+run. It passes on exit 0 with outputs identical to the reference and every file opening
+(an automatic repair), or on a non-zero exit with an `error:` line that names the damaged
+file or its folder and no traceback (a clear error). A traceback, an error that does not
+say which file (an unclear error), or exit 0 with other outputs (a wrong result) fails.
 
 Prints a table, writes `--json`, exits 1 when a check fails. `--out` keeps the folders
 (default: a temporary folder, removed when every check passed).
@@ -41,6 +45,7 @@ import csv
 import fnmatch
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -76,8 +81,6 @@ IGNORED = [
     ("stages/data.json", "outputs.collect.collected"),
 ]
 COMPARED = (".safetensors", ".npz", ".hdf5", ".json", ".jsonl", ".csv")
-# Not compared: pictures and rendered text (PNG, HTML, Markdown), which show the numbers compared above
-# and the wall times that legitimately differ.
 
 
 # --------------------------------------------------------------------------- jobs
@@ -325,9 +328,10 @@ def unreadable(root: Path) -> list[str]:
     return bad
 
 
-def compare(ref: Path, run: Path, aliases: dict[str, str]) -> list[str]:
+def compare(ref: Path, run: Path, aliases: dict[str, str], bytes_differ: list[str] | None = None) -> list[str]:
     """How the folder `run` differs from the reference folder `ref` (empty: identical); the paths of
-    `aliases` are written as their placeholders on both sides (each run names its own folders)."""
+    `aliases` are written as their placeholders on both sides (each run names its own folders).
+    Datasets and weights whose contents are equal but bytes are not go to `bytes_differ`."""
     a, _ = walk(ref)
     b, _ = walk(run)
     out = [f"{rel} only in the reference" for rel in sorted(set(a) - set(b))]
@@ -336,9 +340,13 @@ def compare(ref: Path, run: Path, aliases: dict[str, str]) -> list[str]:
         if a[rel].suffix not in COMPARED:
             continue
         try:
-            out += diff(read_any(a[rel], aliases), read_any(b[rel], aliases), rel)
+            found = diff(read_any(a[rel], aliases), read_any(b[rel], aliases), rel)
         except Exception as exc:
-            out.append(f"{rel}: does not open ({type(exc).__name__}: {str(exc)[:80]})")
+            found = [f"{rel}: does not open ({type(exc).__name__}: {str(exc)[:80]})"]
+        out += found
+        binary = a[rel].suffix in (".safetensors", ".npz", ".hdf5")
+        if not found and binary and bytes_differ is not None and a[rel].read_bytes() != b[rel].read_bytes():
+            bytes_differ.append(rel)
     return out
 
 
@@ -355,6 +363,7 @@ class JobResult:
     differences: list[str] = field(default_factory=list)
     corrupt: list[str] = field(default_factory=list)  # files that did not open, after a kill or at the end
     leftovers: list[str] = field(default_factory=list)  # debris left at the end of a chain
+    bytes_differ: list[str] = field(default_factory=list)  # binary files of equal contents, other bytes
     orphans: list[str] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)  # attempts that failed (exit status, last lines)
     kill_after_s: list[float] = field(default_factory=list)  # each killed attempt's run time
@@ -418,11 +427,14 @@ def kill_job(job: str, kills: int, refs: References, root: Path, runner: Runner,
                 res.corrupt += [f"after kill {res.kills}: {b}" for b in unreadable(folder)] if folder.exists() else []
                 continue
             res.missed += delay is not None  # it finished first: this chain is done, the next one starts afresh
+            if attempt_no == 1 and a.rc == 0:
+                ref_wall = min(ref_wall, a.wall_s)  # a whole run this quick: later moments fall within it
             if a.rc != 0:
                 res.errors.append(f"chain {res.chains}, attempt {attempt_no}: exit {a.rc}: {a.tail()}")
                 break
             res.corrupt += unreadable(folder)
-            res.differences += compare(refs.folders[job], folder, {**refs.aliases(), str(folder): f"<{job}>"})
+            res.differences += compare(refs.folders[job], folder, {**refs.aliases(), str(folder): f"<{job}>"},
+                                       res.bytes_differ)
             res.leftovers += [f"chain {res.chains}: {d}" for d in walk(folder)[1]]
             break
         if res.errors:
@@ -502,7 +514,8 @@ def corrupt_case(case: Case, refs: References, root: Path, runner: Runner, rng: 
     errors = [x.strip() for x in text.splitlines() if x.strip().startswith("error:")]
     row.update(rc=a.rc, wall_s=round(a.wall_s, 1), last_lines=a.tail())
     if "Traceback" in text:
-        row.update(outcome="traceback")
+        raised = [x.strip() for x in text.splitlines() if re.match(r"^\w*(Error|Exception|BadZipFile): ", x.strip())]
+        row.update(outcome="traceback", error=(raised or [a.tail(1)])[-1][:300])
     elif a.rc == 0:
         found = compare(refs.get(what), out, {**aliases, **refs.aliases()}) + unreadable(out)
         good = "repaired" if case.consumer == "rerun" else "correct result"
@@ -595,7 +608,7 @@ def print_tables(report: dict) -> None:
         print(f"\n{'damaged file':<32}{'consumer':<16}{'outcome':<16}passed")
         for r in report["corrupt"]:
             print(f"{r['name']:<32}{r['consumer']:<16}{r['outcome']:<16}{'yes' if r['passed'] else 'NO'}")
-            detail = r.get("error") or (r["last_lines"] if not r["passed"] else "")
+            detail = r.get("error") or (r.get("last_lines", "") if not r["passed"] else "")
             if detail:
                 print(f"    {r.get('file', '')} ({r.get('damage', '')}): {detail[:200]}")
     print(f"\n{'PASSED' if report['passed'] else 'FAILED'} in {report['wall_s']:.0f} s")
