@@ -23,7 +23,16 @@ from ..runtime.seeds import SCRIPTED_SEED_BASE, TELEOP_SEED_BASE
 from ..terrains import TRAINING_TERRAINS, get_terrain
 from .episodes import DEMO_SOURCES
 from .recording import record_episode
-from .store import affected_dataset_ids, as_data_dir, commit_episode, staged_episodes, sync_dataset
+from .store import (
+    affected_dataset_ids,
+    as_data_dir,
+    commit_episode,
+    dataset_id,
+    load_episodes,
+    read_metadata,
+    staged_episodes,
+    sync_dataset,
+)
 from .summary import episode_stats
 
 PAPER_PRESET = {"scripted": 100, "teleop": 20}  # per training terrain (the paper's datasets)
@@ -123,7 +132,15 @@ def remove_stale(requests: list[CollectionRequest], data_dir=None) -> list[str]:
 def collect(requests: list[CollectionRequest], data_dir=None, workers: int | None = None) -> dict:
     """Collect what is missing for every request, then sync the Minari datasets.
 
-    Returns {"collected": n_new, "datasets": [ids], "stats": per (terrain, source)}.
+    The report says what is on disk afterwards, not what was asked for::
+
+        {"collected": new episodes, "collected_transitions": their steps,
+         "datasets": [the ids synced], "dataset_episodes": {id: episodes it holds},
+         "stats": {"<terrain>/<source>": {"episodes": in its dataset, "transitions": in its dataset,
+                   success_rate, ... (`episode_stats` of the whole dataset), "dataset_id": id,
+                   "requested": the request's episodes, "new_episodes": collected now, "new_transitions": theirs}}}
+
+    (`--seed 5 --episodes 12` over seeds 0-11 collects seeds 12-16: 5 new, 17 in the dataset.)
     """
     dd = as_data_dir(data_dir)
     dd.check_writable()  # before any work: a read-only folder fails now, not after an hour
@@ -148,9 +165,16 @@ def collect(requests: list[CollectionRequest], data_dir=None, workers: int | Non
     ids = [ds for ds in ids if sync_dataset(dd, ds) is not None]
     stats = {}
     for req in requests:
-        eps = [ep for ep in staged_episodes(dd, req.terrain, req.source) if ep.seed in set(req.seeds())]
-        stats[f"{req.terrain}/{req.source}"] = episode_stats(eps) if eps else {"episodes": 0}
-    return {"collected": len(results), "datasets": ids, "stats": stats}
+        ds = dataset_id(req.terrain, req.source)
+        eps = load_episodes(ds, dd) if ds in ids else []  # what the dataset holds now, read back
+        new = [r for r in results if (r["terrain"], r["source"]) == (req.terrain, req.source)]
+        stats[f"{req.terrain}/{req.source}"] = {
+            **(episode_stats(eps) if eps else {"episodes": 0, "transitions": 0}),
+            "dataset_id": ds, "requested": req.episodes,
+            "new_episodes": len(new), "new_transitions": int(sum(r["steps"] for r in new))}
+    return {"collected": len(results), "collected_transitions": int(sum(r["steps"] for r in results)),
+            "datasets": ids, "dataset_episodes": {ds: int(read_metadata(ds, dd)["total_episodes"]) for ds in ids},
+            "stats": stats}
 
 
 def _extraction_one(task: tuple) -> dict:

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import io
 import json
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -129,7 +131,11 @@ def save_npz(ep: Episode, path: str | Path) -> Path:
 
 
 def load_npz(path: str | Path) -> Episode:
-    """Read an episode written by `save_npz` (EpisodeError if it is not one)."""
+    """Read an episode written by `save_npz`; EpisodeError naming the file on any damage.
+
+    A truncated or overwritten file (not a zip, a member cut short, a bad CRC), a missing
+    array or header field and arrays of the wrong shape are all EpisodeErrors.
+    """
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -137,13 +143,18 @@ def load_npz(path: str | Path) -> Episode:
             infos = {k[5:]: z[k] for k in z.files if k.startswith("info.")}
             arrays = {k: z[k] for k in ("observations", "actions", "rewards", "terminations",
                                         "truncations")}
-    except (OSError, KeyError, ValueError) as exc:
-        raise EpisodeError(f"{path}: not a readable excavrl episode file ({exc}).") from exc
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        raise EpisodeError(f"{path}: not a readable excavrl episode file ({type(exc).__name__}: {exc}).") from exc
+    if not isinstance(header, dict):
+        raise EpisodeError(f"{path}: the header is {type(header).__name__}, expected a JSON object.")
     if header.get("format_version") != EPISODE_FORMAT_VERSION:
         raise EpisodeError(f"{path}: episode format {header.get('format_version')}, this excavrl "
                            f"reads {EPISODE_FORMAT_VERSION}; re-collect or convert it.")
+    missing = [k for k in ("terrain", "source", "seed") if k not in header]
+    if missing:
+        raise EpisodeError(f"{path}: the header lacks {', '.join(missing)}.")
     try:
         return Episode(**arrays, infos=infos, terrain=header["terrain"], source=header["source"],
-                       seed=header["seed"], meta=header.get("meta", {}))
-    except EpisodeError as exc:
+                       seed=int(header["seed"]), meta=header.get("meta", {}))
+    except (EpisodeError, TypeError, ValueError) as exc:
         raise EpisodeError(f"{path}: {exc}") from exc

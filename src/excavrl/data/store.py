@@ -46,10 +46,11 @@ from pathlib import Path
 import numpy as np
 import platformdirs
 
-from ..runtime.files import fsync_dir, fsync_tree
+from ..runtime.files import fsync_dir, fsync_tree, move_aside
 from ..terrains import TRAINING_TERRAINS, TerrainSpec, get_terrain, terrain_names
 from .episodes import (
     ACT_DIM,
+    DEMO_SOURCES,
     OBS_DIM,
     OBS_NAMES,
     SOURCES,
@@ -80,12 +81,20 @@ class DatasetError(DataError, ValueError):
     """A dataset is missing, malformed, of another schema version, or cannot hold the episodes."""
 
 
+class DamagedDatasetError(DatasetError):
+    """A dataset's files are unreadable, or hold other episodes than its metadata.json lists."""
+
+
 class DataDirError(DataError, PermissionError):
     """The data folder cannot be created or written."""
 
 
 class StagingWarning(UserWarning):
     """A staged file was skipped: a `*.tmp` leftover, a corrupt episode (moved aside), a misplaced one."""
+
+
+class DatasetRepairWarning(UserWarning):
+    """A damaged dataset was moved aside (`data.corrupt`) and rebuilt from staging."""
 
 
 # --------------------------------------------------------------------------- layout
@@ -307,11 +316,11 @@ def _read_staged(files: dict[str, Path], terrain: str, source: str):
         try:
             ep = load_npz(path)
         except EpisodeError as exc:
-            aside = path.with_name(path.name + ".corrupt")
-            os.replace(path, aside)
+            aside = move_aside(path)
             corrupt.append(aside)
-            warnings.warn(f"Moved the corrupt episode {path} aside to {aside}: {exc}", StagingWarning,
-                          stacklevel=3)
+            warnings.warn(f"Moved the corrupt episode {path} aside to {aside} ({exc}); the next `excavrl "
+                          "collect` of its seed records it again (an imported log: `excavrl import` it again).",
+                          StagingWarning, stacklevel=3)
             continue
         try:
             ok = (ep.terrain, ep.source, episode_key(ep)) == (terrain, source, key)
@@ -391,6 +400,7 @@ def sync_dataset(data_dir: DataDirLike, dataset_id: str) -> Path | None:
         return None
     ds_dir = _prepare(dd, dataset_id)
     with _build_lock(ds_dir):
+        _set_aside_if_damaged(ds_dir, dataset_id)
         staged = {(t, s, k): p for t in terrains for s in sources for k, p in _staged_files(dd, t, s).items()}
         episodes = _appendable(dd, dataset_id, staged)
         if episodes is None:  # rebuild in full
@@ -403,6 +413,29 @@ def sync_dataset(data_dir: DataDirLike, dataset_id: str) -> Path | None:
             current = _resolved_data(ds_dir)
             _publish_new(ds_dir, lambda build: _write_appended(build, current, episodes), None)
     return ds_dir
+
+
+def _set_aside_if_damaged(ds_dir: Path, dataset_id: str) -> Path | None:
+    """Rename a damaged `data` to `data.corrupt` (kept, never deleted) so that it is
+    rebuilt from staging; a DatasetRepairWarning says so. Call with the build lock held."""
+    link = ds_dir / _LINK
+    if link.is_symlink() and not link.exists():  # the folder it names is gone: nothing to keep
+        link.unlink()
+        warnings.warn(f"The dataset {dataset_id} at {link} named a missing folder; rebuilding it from staging.",
+                      DatasetRepairWarning, stacklevel=3)
+        return None
+    if not link.exists():
+        return None
+    reason = dataset_damage(link)
+    if reason is None:
+        return None
+    aside = move_aside(link.resolve(), _LINK)
+    if link.is_symlink():
+        link.unlink()
+        fsync_dir(ds_dir)
+    warnings.warn(f"The dataset {dataset_id} at {link} was damaged ({reason}); moved its files aside to {aside} "
+                  "and rebuilding it from the staged episodes.", DatasetRepairWarning, stacklevel=3)
+    return aside
 
 
 def _all_staged(dd: DataDir, dataset_id: str) -> list[Episode]:
@@ -637,6 +670,9 @@ def _verify_build(build: Path, episodes: list[Episode] | None) -> None:
                            f"{sum(ep.length for ep in episodes)}; the old dataset was kept.")
     if len(MinariDataset(build)) != expected:
         raise DatasetError(f"The new build {build} does not open with Minari; the old dataset was kept.")
+    reason = dataset_damage(build)
+    if reason is not None:
+        raise DatasetError(f"The new build {build} is not whole ({reason}); the old dataset was kept.")
 
 
 def _swap(ds_dir: Path, build: Path) -> None:
@@ -725,10 +761,15 @@ def open_dataset(dataset_id: str, data_dir: DataDirLike):
 
     meta = read_metadata(dataset_id, data_dir)
     path = dataset_data_path(dataset_id, data_dir)
+    reason = dataset_damage(path)
+    if reason is not None:
+        raise DamagedDatasetError(f"The dataset {dataset_id} at {path} is damaged: {reason}. "
+                                  f"{_repair_hint(dataset_id, as_data_dir(data_dir))}")
     try:
         ds = MinariDataset(path)
     except (ValueError, OSError, KeyError) as exc:
-        raise DatasetError(f"{path}: Minari cannot open it ({exc}); rebuild it from staging.") from exc
+        raise DamagedDatasetError(f"{path}: Minari cannot open it ({exc}). "
+                                  f"{_repair_hint(dataset_id, as_data_dir(data_dir))}") from exc
     for field, space, dim in (("observation_space", ds.observation_space, OBS_DIM),
                               ("action_space", ds.action_space, ACT_DIM)):
         if getattr(space, "shape", None) != (dim,):
@@ -743,6 +784,17 @@ def load_episodes(dataset_id: str, data_dir: DataDirLike) -> list[Episode]:
     """Read a dataset back into Episodes (exactly the episodes it was built from, canonical order)."""
     ds = open_dataset(dataset_id, data_dir)
     path = dataset_data_path(dataset_id, data_dir)
+    try:
+        return _read_episodes(ds, path)
+    except (OSError, KeyError, RuntimeError, TypeError, ValueError) as exc:  # h5py's errors on a damaged file
+        if isinstance(exc, DatasetError):
+            raise
+        raise DamagedDatasetError(f"The dataset {dataset_id} at {path} is damaged: reading it failed "
+                                  f"({type(exc).__name__}: {exc}). "
+                                  f"{_repair_hint(dataset_id, as_data_dir(data_dir))}") from exc
+
+
+def _read_episodes(ds, path: Path) -> list[Episode]:
     indices = ds.episode_indices
     attrs = list(ds.storage.get_episode_metadata(indices))
     out = []
@@ -766,6 +818,62 @@ def load_episodes(dataset_id: str, data_dir: DataDirLike) -> list[Episode]:
         except EpisodeError as exc:
             raise DatasetError(f"{where}: {exc}") from exc
     return out
+
+
+def dataset_damage(path: str | os.PathLike) -> str | None:
+    """What is wrong with the dataset files in `path` (a dataset's `data` folder), None if they are whole.
+
+    Reads metadata.json and the HDF5 file's attributes, no arrays (a fraction of a second for
+    hundreds of episodes): metadata.json parses; main_data.hdf5 opens (a truncated file does
+    not); it holds exactly the episodes metadata.json counts, each with the key and, in sum,
+    the steps metadata.json lists.
+    """
+    import h5py
+
+    path = Path(path)
+    meta_path, h5_path = path / "metadata.json", path / "main_data.hdf5"
+    if not meta_path.is_file():
+        return f"{meta_path} is missing"
+    try:
+        meta = json.loads(meta_path.read_text())
+        n, steps = int(meta["total_episodes"]), int(meta["total_steps"])
+        keys = list(meta["excavrl_episode_keys"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        return f"{meta_path} is unreadable ({type(exc).__name__}: {exc})"
+    if not h5_path.is_file():
+        return f"{h5_path} is missing"
+    try:
+        with h5py.File(h5_path, "r") as f:
+            found = sorted(name for name in f.keys() if name.startswith("episode_"))
+            if len(found) != n or len(keys) != n:
+                return (f"{h5_path} holds {len(found)} episodes, {meta_path} counts {n} "
+                        f"(and lists {len(keys)} keys)")
+            total = 0
+            for i, key in enumerate(keys):
+                attrs = f[f"episode_{i}"].attrs
+                record = json.loads(attrs["excavrl_json"])
+                seen = "/".join((record["terrain"], record["source"], str(record["key"])))
+                if seen != key:
+                    return f"{h5_path}: episode {i} is {seen}, {meta_path} lists {key}"
+                total += int(attrs["total_steps"])
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError) as exc:
+        return f"{h5_path} is unreadable ({type(exc).__name__}: {exc})"
+    if total != steps:
+        return f"{h5_path} holds {total} steps, {meta_path} counts {steps}"
+    return None
+
+
+def _repair_hint(dataset_id: str, dd: DataDir) -> str:
+    """The command that rebuilds `dataset_id` from the staged episodes."""
+    _, sources = parse_dataset_id(dataset_id)
+    group = dataset_id.split("/")[1]
+    call = f"excavrl.data.store.sync_dataset({str(dd.root)!r}, {dataset_id!r})"
+    demo = [s for s in sources if s in DEMO_SOURCES]
+    if not demo:
+        return f"Rebuild it from the staged episodes with {call} (the damaged files are moved aside)."
+    source = demo[0] if len(sources) == 1 else "both"
+    return (f"Rebuild it from the staged episodes with `excavrl collect --terrain {group} --source {source} "
+            f"--episodes 0 --data-dir {dd.root}` or {call} (the damaged files are moved aside).")
 
 
 def _decode_info(value) -> np.ndarray:

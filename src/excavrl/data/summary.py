@@ -1,6 +1,7 @@
 """`excavrl data summary`: per-dataset statistics, histograms, and a table for the terminal.
 
-`summarize` reads every per-(terrain, source) dataset of a data folder and writes
+`summarize` reads every per-(terrain, source) dataset of a data folder (a damaged one is
+rebuilt from staging first, its files kept aside: `store.sync_dataset`) and writes
 `summary.json` and three PNG figures (returns, episode lengths, maximum contact force:
 one panel per terrain, the sources overlaid). Combined datasets are counted, not
 re-analysed: they are unions of the per-source ones.
@@ -18,13 +19,16 @@ from ..terrains import terrain_names
 from .episodes import SOURCES, Episode
 from .store import (
     SCHEMA_VERSION,
+    DamagedDatasetError,
     DataDirLike,
     as_data_dir,
     check_writable,
     list_datasets,
     load_episodes,
+    open_dataset,
     parse_dataset_id,
     read_metadata,
+    sync_dataset,
 )
 
 SUMMARY_FILE = "summary.json"
@@ -72,6 +76,7 @@ def summarize(data_dir: DataDirLike, out_dir: str | Path,
     for ds_id in sorted(list_datasets(dd), key=_dataset_order):
         terrains, sources = parse_dataset_id(ds_id)
         if len(terrains) > 1 or len(sources) > 1:
+            _repaired(open_dataset, ds_id, dd)
             meta = read_metadata(ds_id, dd)
             combined.append({"dataset_id": ds_id, "terrains": meta["excavrl_terrains"],
                              "sources": meta["excavrl_sources"], "episodes": meta["total_episodes"],
@@ -79,7 +84,7 @@ def summarize(data_dir: DataDirLike, out_dir: str | Path,
             continue
         if progress is not None:
             progress(ds_id)
-        episodes = load_episodes(ds_id, dd)
+        episodes = _repaired(load_episodes, ds_id, dd)
         if not episodes:
             continue
         datasets.append({"dataset_id": ds_id, "terrain": terrains[0], "source": sources[0],
@@ -97,6 +102,17 @@ def summarize(data_dir: DataDirLike, out_dir: str | Path,
                "combined": combined, "plots": plots, "versions": versions()}
     write_json_atomic(out_dir / SUMMARY_FILE, summary)
     return summary
+
+
+def _repaired(read: Callable, ds_id: str, dd):
+    """`read(ds_id, dd)`; a damaged dataset is first rebuilt from staging (`sync_dataset` moves the damaged
+    files aside and warns), and stays an error only when nothing is staged to rebuild it from."""
+    try:
+        return read(ds_id, dd)
+    except DamagedDatasetError:
+        if sync_dataset(dd, ds_id) is None:
+            raise
+        return read(ds_id, dd)
 
 
 def _dataset_order(ds_id: str) -> tuple:

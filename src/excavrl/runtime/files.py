@@ -1,4 +1,5 @@
-"""Atomic file writes and short content hashes: the one implementation every layer uses.
+"""Atomic file writes, damaged files kept aside, short content hashes: the one implementation
+every layer uses.
 
 A write goes to a unique temporary name in the target's folder, is flushed to disk
 (fsync), then renamed over the target (`os.replace`): a kill or a full disk never leaves
@@ -79,6 +80,21 @@ def fsync_tree(folder: str | Path) -> None:
             with open(path, "rb") as f:
                 os.fsync(f.fileno())
     fsync_dir(folder)
+
+
+def move_aside(path: str | Path, name: str | None = None) -> Path:
+    """Rename a damaged file or folder to `<name>.corrupt` beside it (`<name>.corrupt-2`, -3, ...
+    when taken: an earlier one is never overwritten); `name` defaults to the path's own. Returns
+    the new path. Damaged files are kept for inspection this way, never deleted."""
+    path = Path(path)
+    base = path.parent / f"{name or path.name}.corrupt"
+    aside, n = base, 1
+    while aside.exists() or aside.is_symlink():
+        n += 1
+        aside = base.with_name(f"{base.name}-{n}")
+    os.rename(path, aside)
+    fsync_dir(path.parent)
+    return aside
 
 
 def short_hash(*parts: str | bytes) -> str:

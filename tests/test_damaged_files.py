@@ -1,0 +1,233 @@
+"""Damaged files: every file excavrl reads back is checked, and a damaged one is named, repaired or refused.
+
+Each test damages one file the way a full disk, a kill or a stray editor does (truncation,
+garbage bytes, an edited field), runs the public function (and the CLI where it is cheap),
+and checks the outcome: the rebuilt result, or one clear error naming the file and the
+command that repairs it; and that the damaged file is kept aside, never deleted.
+"""
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+from test_data_import import two_episode_csv
+from test_data_store import assert_same_episode, synthetic_episode
+from typer.testing import CliRunner
+
+from excavrl.cli import app
+from excavrl.data import store
+from excavrl.data.collect import CollectionRequest, collect, make_source_policy
+from excavrl.data.summary import summarize
+from excavrl.envs.config import physics_key
+
+DS = "excavrl/sand/scripted-v0"
+
+
+def demo_episode(seed: int):
+    """A synthetic scripted episode `collect` accepts as its own (this demonstrator, this physics)."""
+    return synthetic_episode(seed, meta={"bed": seed % 8, "physics_key": physics_key("sand"),
+                                         "demonstrator_version": make_source_policy("scripted").version})
+
+
+def staged_data(tmp_path, seeds=range(4)):
+    for s in seeds:
+        store.commit_episode(demo_episode(s), tmp_path)
+    store.sync_dataset(tmp_path, DS)
+    return store.dataset_data_path(DS, tmp_path)
+
+
+def truncate(path, keep: float = 0.5) -> bytes:
+    raw = path.read_bytes()
+    path.write_bytes(raw[: int(len(raw) * keep)])
+    return raw
+
+
+def corrupt_asides(tmp_path):
+    return sorted(store.DataDir(tmp_path).dataset_path(DS).glob("data.corrupt*"))
+
+
+# --------------------------------------------------------------------------- Minari datasets
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "fewer_episodes"])
+def test_a_damaged_dataset_is_refused_by_readers_naming_it_and_the_repair(tmp_path, damage):
+    data = staged_data(tmp_path)
+    h5 = data / "main_data.hdf5"
+    if damage == "truncate":
+        truncate(h5)
+    elif damage == "garbage":
+        h5.write_bytes(b"\0garbage" * 1000)
+    else:  # metadata.json counts an episode the file does not hold
+        meta = json.loads((data / "metadata.json").read_text())
+        meta["total_episodes"] += 1
+        meta["excavrl_episode_keys"].append("sand/scripted/99")
+        (data / "metadata.json").write_text(json.dumps(meta))
+    assert store.dataset_damage(data) is not None
+    for read in (store.open_dataset, store.load_episodes):
+        with pytest.raises(store.DamagedDatasetError) as err:
+            read(DS, tmp_path)
+        msg = str(err.value)
+        assert str(data) in msg and "damaged" in msg
+        assert f"excavrl collect --terrain sand --source scripted --episodes 0 --data-dir {tmp_path}" in msg
+
+
+def test_sync_moves_a_truncated_dataset_aside_and_rebuilds_it_from_staging(tmp_path):
+    data = staged_data(tmp_path)
+    before = store.load_episodes(DS, tmp_path)
+    raw = truncate(data / "main_data.hdf5")
+    damaged = (data / "main_data.hdf5").read_bytes()
+    with pytest.warns(store.DatasetRepairWarning, match="damaged.*moved its files aside"):
+        store.sync_dataset(tmp_path, DS)
+    after = store.load_episodes(DS, tmp_path)
+    assert len(after) == len(before) == 4
+    for a, b in zip(before, after, strict=True):
+        assert_same_episode(a, b)
+    (aside,) = corrupt_asides(tmp_path)
+    assert (aside / "main_data.hdf5").read_bytes() == damaged and len(damaged) < len(raw)  # kept as found
+    # Whole again: the next sync changes nothing and warns nothing.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        store.sync_dataset(tmp_path, DS)
+    assert corrupt_asides(tmp_path) == [aside]
+
+
+def test_collect_repairs_a_truncated_dataset_then_appends(tmp_path):
+    """The user's report: the same collect rerun must not trust metadata.json; a larger one must not crash."""
+    data = staged_data(tmp_path, range(12))
+    truncate(data / "main_data.hdf5")
+    with pytest.warns(store.DatasetRepairWarning):
+        report = collect([CollectionRequest("sand", "scripted", 12)], tmp_path, workers=1)
+    assert report["collected"] == 0 and report["stats"]["sand/scripted"]["episodes"] == 12
+    assert len(store.load_episodes(DS, tmp_path)) == 12 and len(corrupt_asides(tmp_path)) == 1
+
+
+def test_cli_collect_and_summary_repair_a_truncated_dataset(tmp_path):
+    data = staged_data(tmp_path, range(3))
+    truncate(data / "main_data.hdf5")
+    runner = CliRunner()
+    result = runner.invoke(app, ["data", "summary", "--data-dir", str(tmp_path), "--out", str(tmp_path / "s")])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "s" / "summary.json").read_text())
+    assert [d["episodes"] for d in summary["datasets"] if d["dataset_id"] == DS] == [3]
+    assert len(corrupt_asides(tmp_path)) == 1
+    truncate(store.dataset_data_path(DS, tmp_path) / "main_data.hdf5")
+    result = runner.invoke(app, ["collect", "--terrain", "sand", "--source", "scripted", "--episodes", "3",
+                                 "--workers", "1", "--data-dir", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    assert len(store.load_episodes(DS, tmp_path)) == 3 and len(corrupt_asides(tmp_path)) == 2
+
+
+def test_summary_of_a_damaged_dataset_with_nothing_staged_is_one_clear_error(tmp_path):
+    data = staged_data(tmp_path, range(2))
+    for p in store.DataDir(tmp_path).staging_dir("sand", "scripted").iterdir():
+        p.unlink()
+    truncate(data / "main_data.hdf5")
+    with pytest.raises(store.DamagedDatasetError, match="damaged") as err:
+        summarize(tmp_path, tmp_path / "s")
+    assert str(data) in str(err.value)
+    result = CliRunner().invoke(app, ["data", "summary", "--data-dir", str(tmp_path), "--out", str(tmp_path / "s")])
+    assert result.exit_code == 2 and "damaged" in result.output and "Traceback" not in result.output
+
+
+# --------------------------------------------------------------------------- staged episodes
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "missing_key", "wrong_shape", "bad_header"])
+def test_a_damaged_staged_episode_is_moved_aside_with_a_warning(tmp_path, damage):
+    for s in range(4):
+        store.commit_episode(demo_episode(s), tmp_path)
+    path = store.DataDir(tmp_path).episode_path("sand", "scripted", 3)
+    if damage == "truncate":
+        truncate(path, 0.6)
+    elif damage == "garbage":
+        raw = bytearray(path.read_bytes())
+        raw[200:400] = b"\xff" * 200
+        path.write_bytes(bytes(raw))
+    else:
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}
+        if damage == "missing_key":
+            del arrays["actions"]
+        elif damage == "wrong_shape":
+            arrays["observations"] = arrays["observations"][:, :5]
+        else:
+            arrays["header_json"] = np.frombuffer(b'{"format_version": 1}', np.uint8)
+        np.savez(path, **arrays)
+    damaged = path.read_bytes()
+    with pytest.raises(store.EpisodeError, match=str(path)):
+        store.load_npz(path)
+    with pytest.warns(store.StagingWarning, match=f"Moved the corrupt episode {path}.*excavrl collect"):
+        scan = store.scan_staging(tmp_path, "sand", "scripted")
+    assert [e.seed for e in scan.episodes] == [0, 1, 2]
+    assert scan.corrupt == [path.with_name("ep_3.npz.corrupt")] and scan.corrupt[0].read_bytes() == damaged
+    assert not path.exists()
+
+
+def test_a_second_corrupt_copy_never_overwrites_the_first(tmp_path):
+    folder = store.DataDir(tmp_path).staging_dir("sand", "scripted")
+    folder.mkdir(parents=True)
+    for text in (b"first", b"second"):
+        (folder / "ep_3.npz").write_bytes(text)
+        with pytest.warns(store.StagingWarning):
+            store.scan_staging(tmp_path, "sand", "scripted")
+    assert (folder / "ep_3.npz.corrupt").read_bytes() == b"first"
+    assert (folder / "ep_3.npz.corrupt-2").read_bytes() == b"second"
+
+
+def test_train_and_import_go_past_a_truncated_staged_episode(tmp_path):
+    """`train` reads staging through the pipeline's demonstrations(); `import` syncs the datasets."""
+    from excavrl.data.importer import import_logs
+    from excavrl.pipeline.commands import demonstrations
+
+    for s in range(3):
+        store.commit_episode(demo_episode(s), tmp_path)
+    path = store.DataDir(tmp_path).episode_path("sand", "scripted", 1)
+    truncate(path)
+    with pytest.warns(store.StagingWarning, match="corrupt"):
+        eps = demonstrations("sand", str(tmp_path))
+    assert sorted(e.seed for e in eps) == [0, 2] and path.with_name("ep_1.npz.corrupt").exists()
+    truncate(store.DataDir(tmp_path).episode_path("sand", "scripted", 2))
+    log, _ = two_episode_csv(tmp_path / "log.csv")
+    with pytest.warns(store.StagingWarning, match="corrupt"):
+        result = import_logs([log], "sand", tmp_path)
+    assert "excavrl/sand/all-v0" in result.datasets
+    assert [e.source for e in store.load_episodes("excavrl/sand/all-v0", tmp_path)] == ["scripted"] + ["imported"] * 2
+    assert [e.seed for e in store.staged_episodes(tmp_path, "sand", "scripted")] == [0]
+
+
+def test_collect_recollects_a_corrupt_episode_byte_for_byte(tmp_path):
+    """The re-collected episode is the file an undamaged run wrote (collection is deterministic)."""
+    collect([CollectionRequest("sand", "scripted", 2)], tmp_path, workers=1)
+    path = store.DataDir(tmp_path).episode_path("sand", "scripted", 1)
+    original = path.read_bytes()
+    before = store.load_episodes(DS, tmp_path)
+    truncate(path)
+    with pytest.warns(store.StagingWarning, match="corrupt"):
+        report = collect([CollectionRequest("sand", "scripted", 2)], tmp_path, workers=1)
+    assert report["collected"] == 1 and report["stats"]["sand/scripted"]["episodes"] == 2
+    assert path.read_bytes() == original
+    assert path.with_name("ep_1.npz.corrupt").stat().st_size < len(original)
+    for a, b in zip(before, store.load_episodes(DS, tmp_path), strict=True):
+        assert_same_episode(a, b)
+
+
+# --------------------------------------------------------------------------- collect's report
+
+
+def test_collect_reports_what_the_dataset_holds_not_what_was_asked(tmp_path):
+    staged_data(tmp_path, range(12))
+    report = collect([CollectionRequest("sand", "scripted", 5)], tmp_path, workers=1)
+    row = report["stats"]["sand/scripted"]
+    assert (row["episodes"], row["requested"], row["new_episodes"], row["new_transitions"]) == (12, 5, 0, 0)
+    assert row["transitions"] == sum(e.length for e in store.load_episodes(DS, tmp_path))
+    assert report["dataset_episodes"][DS] == 12 and report["collected"] == 0
+
+
+def test_collect_with_a_base_seed_reports_the_new_episodes_and_the_total(tmp_path):
+    staged_data(tmp_path, range(3))
+    report = collect([CollectionRequest("sand", "scripted", 2, base_seed=2)], tmp_path, workers=1)
+    row = report["stats"]["sand/scripted"]
+    assert (row["episodes"], row["requested"], row["new_episodes"]) == (4, 2, 1)
+    assert row["new_transitions"] == report["collected_transitions"] > 0
+    assert report["dataset_episodes"][DS] == 4 == len(store.load_episodes(DS, tmp_path))
