@@ -231,3 +231,178 @@ def test_collect_with_a_base_seed_reports_the_new_episodes_and_the_total(tmp_pat
     assert (row["episodes"], row["requested"], row["new_episodes"]) == (4, 2, 1)
     assert row["new_transitions"] == report["collected_transitions"] > 0
     assert report["dataset_episodes"][DS] == 4 == len(store.load_episodes(DS, tmp_path))
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+def _learning():
+    import torch
+
+    from excavrl.learning import checkpoint as ckpt
+    from excavrl.learning import train
+    from excavrl.learning.iql import IQLConfig
+    from excavrl.learning.synthetic import synthetic_episodes
+
+    torch.set_num_threads(1)
+    cfg = IQLConfig(hidden=(16, 16), batch_size=32, steps=12, log_every=4, checkpoint_every=4)
+    return ckpt, train, cfg, synthetic_episodes(3, ("soft",), length=12, seed=5)
+
+
+def _weights(path):
+    """The tensors of a checkpoint, in memory (`load_file` maps the file, which a test then damages)."""
+    from safetensors.torch import load
+
+    return load((path / "model.safetensors").read_bytes())
+
+
+def _same_tensors(a, b):
+    import torch
+
+    assert a.keys() == b.keys()
+    return all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.fixture(scope="module")
+def iql_run(tmp_path_factory):
+    """A finished 12-update IQL run (checkpoints 8 and 12 kept) and its final weights."""
+    ckpt, train, cfg, eps = _learning()
+    out = tmp_path_factory.mktemp("iql")
+    train.train_iql(eps, out, cfg)
+    return out, _weights(ckpt.step_dir(out, 12))
+
+
+def _copy_run(src, dst):
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "header", "swapped_weights", "obs_dim", "tensor_shape"])
+def test_a_damaged_checkpoint_is_one_clear_error_naming_the_file_and_the_remedy(tmp_path, iql_run, damage):
+    ckpt, train, _, _ = _learning()
+    run = _copy_run(iql_run[0], tmp_path / "run")
+    step = ckpt.step_dir(run, 12)
+    weights, meta_path = step / "model.safetensors", step / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    if damage == "truncate":
+        truncate(weights)
+    elif damage == "garbage":  # the header intact, the last weights overwritten
+        weights.write_bytes(weights.read_bytes()[:-64] + b"\xff" * 64)
+    elif damage == "header":
+        weights.write_bytes(b"\x12\x00" * 400)
+    elif damage == "swapped_weights":  # a valid file, but not the one meta.json records
+        weights.write_bytes((ckpt.step_dir(run, 8) / "model.safetensors").read_bytes())
+    elif damage == "obs_dim":
+        meta["obs_dim"] += 1
+        meta_path.write_text(json.dumps(meta))
+    else:  # meta.json lists another shape than the file holds
+        name = next(iter(meta["tensors"]))
+        meta["tensors"][name][1] = [*meta["tensors"][name][1], 2]
+        meta_path.write_text(json.dumps(meta))
+    with pytest.raises(ckpt.DamagedCheckpointError) as err:
+        train.load_agent(run)
+    msg = str(err.value)
+    assert str(step) in msg and "excavrl train" in msg and str(ckpt.step_dir(run, 8)) in msg  # the intact one
+    assert {"truncate": "unreadable safetensors", "garbage": "sha256", "header": "unreadable safetensors",
+            "swapped_weights": "sha256",
+            "obs_dim": "'obs_dim' is 10", "tensor_shape": "listed as"}[damage] in msg
+    assert step.exists()  # a reader never moves anything
+
+
+def test_cli_evaluate_refuses_a_truncated_checkpoint_with_its_name(tmp_path, iql_run):
+    ckpt, _, _, _ = _learning()
+    run = _copy_run(iql_run[0], tmp_path / "run")
+    truncate(ckpt.step_dir(run, 12) / "model.safetensors")
+    result = CliRunner().invoke(app, ["evaluate", "--policy", str(run), "--terrain", "sand", "--episodes", "1",
+                                      "--workers", "1"])
+    assert result.exit_code == 2, result.output
+    words, joined = " ".join(result.output.split()), "".join(result.output.split())  # rich wraps long lines
+    assert str(ckpt.step_dir(run, 12) / "model.safetensors") in joined and "unreadable safetensors" in words
+    assert "Traceback" not in result.output
+
+
+def test_resume_falls_back_to_the_newest_intact_checkpoint_and_ends_with_the_same_weights(tmp_path, iql_run):
+    ckpt, train, cfg, eps = _learning()
+    run = _copy_run(iql_run[0], tmp_path / "run")
+    truncate(ckpt.step_dir(run, 12) / "model.safetensors")
+    damaged = (ckpt.step_dir(run, 12) / "model.safetensors").read_bytes()
+    with pytest.warns(ckpt.CheckpointWarning, match="step_00000012 is damaged.*moved it aside"):
+        train.train_iql(eps, run, cfg)
+    assert _same_tensors(_weights(ckpt.step_dir(run, 12)), iql_run[1])
+    aside = run / "checkpoints" / "step_00000012.corrupt"
+    assert (aside / "model.safetensors").read_bytes() == damaged
+    assert [n for n, _ in ckpt.checkpoints(run)] == [8, 12]
+
+
+def test_resume_with_every_checkpoint_damaged_starts_over_to_the_same_weights(tmp_path, iql_run):
+    ckpt, train, cfg, eps = _learning()
+    run = _copy_run(iql_run[0], tmp_path / "run")
+    for n in (8, 12):
+        (ckpt.step_dir(run, n) / "meta.json").write_text("{")
+    with pytest.warns(ckpt.CheckpointWarning):
+        train.train_iql(eps, run, cfg)
+    assert _same_tensors(_weights(ckpt.step_dir(run, 12)), iql_run[1])
+    assert sorted(p.name for p in (run / "checkpoints").glob("*.corrupt")) == ["step_00000008.corrupt",
+                                                                             "step_00000012.corrupt"]
+
+
+def test_leftovers_of_a_killed_checkpoint_write_are_removed_by_the_next_run(tmp_path, iql_run):
+    import os
+    import subprocess
+    import sys
+
+    ckpt, train, cfg, eps = _learning()
+    run = _copy_run(iql_run[0], tmp_path / "run")
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True).stdout.strip()
+    killed = run / "checkpoints" / f".step_00000016.{dead}.0123abcd.tmp"
+    killed.mkdir()
+    (killed / "model.safetensors").write_bytes(b"half")
+    live = run / "checkpoints" / f".step_00000016.{os.getppid()}.89abcdef.tmp"  # a writer still running
+    live.mkdir()
+    with pytest.warns(ckpt.CheckpointWarning, match="unfinished write"):
+        train.train_iql(eps, run, cfg)
+    assert not killed.exists() and live.exists()
+
+
+def test_checkpoint_cadence_never_changes_the_weights(tmp_path, iql_run):
+    import dataclasses
+
+    ckpt, train, cfg, eps = _learning()
+    for every in (0, 3):
+        out = tmp_path / f"every{every}"
+        train.train_iql(eps, out, dataclasses.replace(cfg, checkpoint_every=every))
+        assert _same_tensors(_weights(ckpt.step_dir(out, 12)), iql_run[1]), every
+    assert [n for n, _ in ckpt.checkpoints(tmp_path / "every3")] == [9, 12]
+    # A resume may change the cadence (config.json otherwise has to match).
+    train.train_iql(eps, tmp_path / "every3", dataclasses.replace(cfg, checkpoint_every=5))
+
+
+def test_an_unreadable_config_json_is_moved_aside_and_the_run_resumes(tmp_path, iql_run):
+    ckpt, train, cfg, eps = _learning()
+    run = _copy_run(iql_run[0], tmp_path / "run")
+    good = (run / "config.json").read_text()
+    (run / "config.json").write_text(good[:20])
+    with pytest.warns(ckpt.CheckpointWarning, match="config.json is unreadable"):
+        train.train_iql(eps, run, cfg)
+    assert (run / "config.json.corrupt").read_text() == good[:20]
+    assert json.loads((run / "config.json").read_text()) == json.loads(good)
+
+
+def test_damaged_encoders_are_refused_then_rewritten_by_rerunning_train_encoders(tmp_path):
+    from excavrl.learning.encoders import EncoderConfig
+
+    ckpt, train, _, eps = _learning()
+    cfg = EncoderConfig(hidden=8, decoder_hidden=(8,), steps=4, batch_size=4, max_demos=2, log_every=2,
+                        checkpoint_every=2)
+    train.train_encoders(eps, tmp_path, cfg)
+    final = _weights(tmp_path / "encoders")
+    damaged = truncate(tmp_path / "encoders" / "model.safetensors")
+    with pytest.raises(ckpt.DamagedCheckpointError, match="excavrl train-encoders") as err:
+        train.load_encoders(tmp_path)
+    assert str(tmp_path / "encoders" / "model.safetensors") in str(err.value)
+    with pytest.warns(ckpt.CheckpointWarning, match="moved it aside"):
+        train.train_encoders(eps, tmp_path, cfg)
+    assert _same_tensors(_weights(tmp_path / "encoders"), final)
+    assert (tmp_path / "encoders.corrupt" / "model.safetensors").read_bytes() == damaged[: len(damaged) // 2]

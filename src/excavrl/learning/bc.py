@@ -33,7 +33,7 @@ class BCConfig:
     adam: Literal["fused", "foreach", "for-loop"] = "fused"  # torch.optim.Adam implementation
     seed: int = 0  # initialisation and batch sampling
     log_every: int = 1000  # updates between CSV rows
-    checkpoint_every: int = 10_000  # updates between checkpoints (0: only at the end)
+    checkpoint_every: int = 1000  # updates between checkpoints (0: only at the end); why 1000: IQLConfig's
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))

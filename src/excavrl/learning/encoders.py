@@ -76,7 +76,10 @@ class EncoderConfig:
     demo_sources: tuple[str, ...] = ("scripted",)  # Episode.source values that count as demos
     seed: int = 0  # initialisation, batches and context sets
     log_every: int = 50  # steps between CSV rows
-    checkpoint_every: int = 500  # steps between checkpoints (0: only at the end)
+    # Steps between checkpoints (0: only at the end). 200: a kill loses a tenth of a CLI-length
+    # run (2000 steps of both LSTM VAEs, a few minutes on a CPU host) for ten small checkpoints;
+    # the cadence never changes the weights (the batch and noise RNGs are checkpointed).
+    checkpoint_every: int = 200
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "decoder_hidden", tuple(int(h) for h in self.decoder_hidden))

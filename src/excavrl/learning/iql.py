@@ -74,7 +74,11 @@ class IQLConfig:
     compile: bool = False
     seed: int = 0  # network initialisation and batch sampling
     log_every: int = 1000  # updates between CSV rows
-    checkpoint_every: int = 10_000  # updates between checkpoints (0: only at the end)
+    # Updates between checkpoints (0: only at the end). 1000: at the 25-220 updates/s of a CPU
+    # host (docs/learning.md) a kill loses under a minute of a CLI-length run (the default 50k
+    # updates: 4-33 min), while a ~5 MB checkpoint costs tens of ms (<1% of the time; the newest
+    # two are kept). The cadence never changes the weights (the sampler RNG is checkpointed).
+    checkpoint_every: int = 1000
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))

@@ -1,8 +1,10 @@
 """Training loops (encoders, IQL, BC), online fine-tuning, and the policy wrapper for the env.
 
-Every loop checkpoints periodically under `<out_dir>/checkpoints/step_<N>/`, resumes from
-the newest one (same optimiser state, step count and batch RNG, so the continued run is
-the run that was killed), logs `<out_dir>/curves.csv` and plots `<out_dir>/curves.png`,
+Every loop checkpoints periodically under `<out_dir>/checkpoints/step_<N>/` (every
+`checkpoint_every` updates of its config; the cadence never changes the weights), resumes
+from the newest intact one (same optimiser state, step count and batch RNG, so the
+continued run is the run that was killed; a damaged newer one is moved aside,
+`checkpoint.resume_checkpoint`), logs `<out_dir>/curves.csv` and plots `<out_dir>/curves.png`,
 and stops at the first non-finite loss with `TrainingDiverged`, leaving the last good
 checkpoint in place. Configs are written to `<out_dir>/config.json` and a resumed run
 must use the same.
@@ -11,6 +13,7 @@ must use the same.
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +23,7 @@ import torch
 
 from ..data.episodes import ACT_DIM, OBS_DIM, OBS_NAMES, Episode
 from ..primitives import PARAMETER_NAMES
-from ..runtime.files import short_hash, write_json_atomic
+from ..runtime.files import move_aside, short_hash, write_json_atomic
 from ..runtime.progress import progress_bar
 from . import checkpoint as ckpt
 from .bc import BCAgent, BCConfig
@@ -87,23 +90,46 @@ def run_loop(step_fn: Callable[[bool], dict[str, torch.Tensor]], start: int, sto
 
 
 def _write_config(out_dir: Path, config: dict, resume: bool) -> None:
-    """config.json beside the results; a resumed run must have been started with the same."""
+    """config.json beside the results; a resumed run must have been started with the same.
+
+    The checkpoint cadence (`checkpoint_every`) may differ: it changes which checkpoints
+    are written, never the weights. config.json keeps the values the run was started with.
+    An unreadable config.json (truncated, not JSON) is moved aside to `config.json.corrupt`
+    with a CheckpointWarning and written again from this call's config.
+    """
     path = out_dir / "config.json"
     config = json.loads(json.dumps(config))  # as JSON holds it (tuples -> lists)
     if resume and path.exists():
-        old = json.loads(path.read_text())
-        if old != config:
-            diff = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k))
-            raise ValueError(f"{out_dir}: this run was started with a different configuration (differs in "
-                             f"{', '.join(diff)}); use a new out_dir or resume=False to start over.")
-        return
+        try:
+            old = json.loads(path.read_text())
+            if not isinstance(old, dict):
+                raise ValueError(f"a JSON {type(old).__name__}, expected an object")
+        except (OSError, ValueError) as exc:
+            aside = move_aside(path)
+            warnings.warn(f"{path} is unreadable ({exc}); moved it aside to {aside} and wrote this run's "
+                          "configuration.", ckpt.CheckpointWarning, stacklevel=3)
+        else:
+            if _without_cadence(old) != _without_cadence(config):
+                diff = sorted(k for k in set(old) | set(config)
+                              if _without_cadence(old).get(k) != _without_cadence(config).get(k))
+                raise ValueError(f"{out_dir}: this run was started with a different configuration (differs in "
+                                 f"{', '.join(diff)}, see {path}); use a new out_dir or resume=False to start "
+                                 "over.")
+            return
     write_json_atomic(path, config)
+
+
+def _without_cadence(config: dict) -> dict:
+    """`config` without the trainers' `checkpoint_every` (what a resume may change)."""
+    return {k: {f: x for f, x in v.items() if f != "checkpoint_every"} if isinstance(v, dict) else v
+            for k, v in config.items()}
 
 
 def _clear_run(out_dir: Path) -> None:
     import shutil
 
     shutil.rmtree(out_dir / "checkpoints", ignore_errors=True)
+    ckpt.remove_leftovers(out_dir)
 
 
 def _episode_summary(episodes: Sequence[Episode]) -> dict:
@@ -194,7 +220,7 @@ def train_encoders(episodes: Sequence[Episode], out_dir: str | Path, cfg: Encode
                 "rng_batches": rng.bit_generator.state, "config": config}
         return ckpt.save_run_checkpoint(out_dir, step, tensors, meta)
 
-    start, last_good = 0, ckpt.latest_checkpoint(out_dir) if resume else None
+    start, last_good = 0, ckpt.resume_checkpoint(out_dir) if resume else None
     if last_good is not None:
         tensors, meta = ckpt.read_checkpoint(last_good)
         ckpt.load_modules({"encoders": enc}, tensors, str(last_good))
@@ -341,7 +367,7 @@ def _train_policy(algo: str, episodes: Sequence[Episode], out_dir: str | Path, c
         tensors, meta = _agent_checkpoint(agent, encoders, buffer, extra)
         return ckpt.save_run_checkpoint(out_dir, step, tensors, meta)
 
-    last_good = ckpt.latest_checkpoint(out_dir) if resume else None
+    last_good = ckpt.resume_checkpoint(out_dir) if resume else None
     start = 0
     if last_good is not None:
         expect = {"algo": algo, "obs_dim": len(names), "obs_names": names,
@@ -428,6 +454,7 @@ def finetune(agent: IQLAgent, collect: Callable[[Policy, int], list[Episode]], e
     if not isinstance(agent, IQLAgent):
         raise TypeError(f"finetune: expected an IQLAgent, got {type(agent).__name__}.")
     out_dir = Path(out_dir)
+    ckpt.remove_leftovers(out_dir)
     if ckpt.checkpoints(out_dir):
         raise ValueError(f"finetune: {out_dir} already holds checkpoints (fine-tuning does not resume, and would "
                          "mix them with its own); give it a new folder.")
