@@ -406,3 +406,34 @@ def test_damaged_encoders_are_refused_then_rewritten_by_rerunning_train_encoders
         train.train_encoders(eps, tmp_path, cfg)
     assert _same_tensors(_weights(tmp_path / "encoders"), final)
     assert (tmp_path / "encoders.corrupt" / "model.safetensors").read_bytes() == damaged[: len(damaged) // 2]
+
+
+# --------------------------------------------------------------------------- cached beds
+
+
+@pytest.mark.parametrize("damage", ["truncate", "missing_field"])
+def test_a_damaged_bed_cache_file_is_kept_aside_and_the_strip_settled_again(tmp_cache, damage):
+    from excavrl.scene.beds import BedCacheError, get_strip, load_strip, strip_path
+    from excavrl.scene.config import SceneConfig
+    from excavrl.terrains import get_terrain
+
+    spec, small = get_terrain("wood_blocks"), SceneConfig(tray_length_m=0.16, strip_beds=2)
+    first = get_strip(spec, small, 0)
+    path = strip_path(spec, small, 0)
+    if damage == "truncate":
+        truncate(path)
+    else:  # a whole zip whose metadata lacks a field (the checksum covers the arrays only)
+        with np.load(path) as f:
+            arrays = {k: f[k] for k in f.files}
+        meta = json.loads(str(arrays.pop("meta")))
+        del meta["length_m"]
+        with open(path, "wb") as f:
+            np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
+    damaged = path.read_bytes()
+    with pytest.raises(BedCacheError, match=str(path)):
+        load_strip(path, spec, small, 0)
+    with pytest.warns(UserWarning, match=f"Rebuilding bed strip: {path}.*kept at {path}.corrupt"):
+        again = get_strip(spec, small, 0)
+    np.testing.assert_array_equal(again.pos, first.pos)
+    assert path.with_name(path.name + ".corrupt").read_bytes() == damaged
+    load_strip(path, spec, small, 0)  # the rewritten cache file is whole

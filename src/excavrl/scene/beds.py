@@ -28,7 +28,7 @@ import numpy as np
 import platformdirs
 from filelock import FileLock
 
-from ..runtime.files import atomic_open
+from ..runtime.files import atomic_open, move_aside
 from ..terrains.particles import ParticleShapes, sample_shapes
 from ..terrains.spec import TerrainSpec
 from .bucket import ImpedanceGains
@@ -171,10 +171,13 @@ def load_strip(path: Path, spec: TerrainSpec, cfg: SceneConfig, strip: int) -> S
             raise BedCacheError(f"{path}: stale ({key}={meta.get(key)!r}, expected {value!r})")
     if meta.get("checksum") != _checksum(arrays):
         raise BedCacheError(f"{path}: checksum mismatch (corrupt file)")
-    shapes = ParticleShapes(meta["shape"], arrays["size"], arrays.get("hull_vertices"))
-    return Strip(spec.name, strip, float(meta["length_m"]), float(meta["slab_width_m"]),
-                 float(meta["fill_height_m"]), shapes, arrays["pos"], arrays["quat"],
-                 arrays["surface_x_m"], arrays["surface_z_m"], float(meta.get("settle_cpu_s", "nan")))
+    try:
+        shapes = ParticleShapes(meta["shape"], arrays["size"], arrays.get("hull_vertices"))
+        return Strip(spec.name, strip, float(meta["length_m"]), float(meta["slab_width_m"]),
+                     float(meta["fill_height_m"]), shapes, arrays["pos"], arrays["quat"],
+                     arrays["surface_x_m"], arrays["surface_z_m"], float(meta.get("settle_cpu_s", "nan")))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise BedCacheError(f"{path}: incomplete ({type(exc).__name__}: {exc})") from exc
 
 
 def get_strip(spec: TerrainSpec, cfg: SceneConfig, strip: int, use_cache: bool = True) -> Strip:
@@ -198,7 +201,9 @@ def get_strip(spec: TerrainSpec, cfg: SceneConfig, strip: int, use_cache: bool =
             try:
                 return load_strip(path, spec, cfg, strip)
             except BedCacheError as exc:
-                warnings.warn(f"Rebuilding bed strip: {exc}", stacklevel=2)
+                aside = move_aside(path)
+                warnings.warn(f"Rebuilding bed strip: {exc}; settling it again (the same bed: settling is "
+                              f"deterministic), the damaged file kept at {aside}.", stacklevel=2)
         settled = settle_strip(spec, cfg, strip)
         try:
             save_strip(settled, path, spec, cfg)
