@@ -437,3 +437,35 @@ def test_a_damaged_bed_cache_file_is_kept_aside_and_the_strip_settled_again(tmp_
     np.testing.assert_array_equal(again.pos, first.pos)
     assert path.with_name(path.name + ".corrupt").read_bytes() == damaged
     load_strip(path, spec, small, 0)  # the rewritten cache file is whole
+
+
+# --------------------------------------------------------------------------- JSON logs and records
+
+
+def test_damaged_lines_of_an_episode_log_are_skipped_with_a_warning(tmp_path):
+    from excavrl.runtime.episode_log import read_log
+    from excavrl.runtime.files import DamagedFileWarning
+
+    log = tmp_path / "episodes.jsonl"
+    log.write_bytes(b'{"task_key": "a", "v": 1}\n\x80\x81 garbage\n[1, 2]\n{"task_key": "b", "v": 2}\n{"task_ke')
+    with pytest.warns(DamagedFileWarning, match=f"{log}: skipped 2 damaged line"):
+        assert read_log(log) == {"a": {"task_key": "a", "v": 1}, "b": {"task_key": "b", "v": 2}}
+    log.write_bytes(b'{"task_key": "a", "v": 1}\n{"task_ke')  # only a torn last line: no warning
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert list(read_log(log)) == ["a"]
+
+
+@pytest.mark.parametrize("text", ['{"hash": "ab', "[]", "\udcff"])
+def test_a_damaged_record_is_set_aside_and_read_as_missing(tmp_path, text):
+    from excavrl.runtime.files import DamagedFileWarning, read_json_record
+
+    marker = tmp_path / "stages" / "data.json"
+    marker.parent.mkdir()
+    raw = text.encode("utf-8", "surrogateescape")
+    marker.write_bytes(raw)
+    with pytest.warns(DamagedFileWarning, match=f"{marker} is unreadable.*moved it aside"):
+        assert read_json_record(marker) is None
+    assert not marker.exists() and marker.with_name("data.json.corrupt").read_bytes() == raw
+    marker.write_text('{"hash": "ab"}')
+    assert read_json_record(marker) == {"hash": "ab"}

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..data.episodes import DEMO_SOURCES
-from ..runtime.files import write_json_atomic
+from ..runtime.files import read_json_record, write_json_atomic
 from ..runtime.parallel import torch_threads
 
 
@@ -85,7 +85,8 @@ def run_finetune_job(job: FinetuneJob) -> str:
     t0 = time.perf_counter()
     out, dest = Path(job.out), Path(job.dest)
     done = dest / "done.json"  # a finished job of a stage that was interrupted later is kept
-    if done.exists() and json.loads(done.read_text())["job"] == finetune_record(job):
+    record = read_json_record(done, keep_aside=False)  # damaged: the job runs again (its folder is cleared)
+    if record is not None and record.get("job") == finetune_record(job):
         return f"fine-tuned {job.kind} on {job.terrain}, seed {job.seed}: done before, kept"
     if dest.exists():
         shutil.rmtree(dest)  # a job killed mid-way does not resume (online episodes): start it again

@@ -37,7 +37,7 @@ from ..data.episodes import DEMO_SOURCES
 from ..envs import PenetrationConfig
 from ..learning.ablations import get_ablation
 from ..runtime.executor import current_executor, record_tasks
-from ..runtime.files import short_hash, write_json_atomic
+from ..runtime.files import read_json_record, short_hash, write_json_atomic
 from ..runtime.parallel import default_workers, run_tasks
 from ..runtime.provenance import CPUShare, TreeMemory, code_version, versions
 from .config import ReproduceConfig
@@ -87,8 +87,8 @@ class Pipeline:
         self.hashes[name] = h
         marker = self.out / "stages" / f"{name}.json"
         folder = self.out / name
-        if marker.exists():
-            record = json.loads(marker.read_text())
+        record = read_json_record(marker)  # a damaged marker is kept aside: the stage runs again
+        if record is not None:
             if record.get("hash") == h:
                 theirs = (record.get("code") or {}).get("source_hash")
                 other = "" if theirs == code["source_hash"] else f", computed by other code ({theirs or 'unrecorded'})"

@@ -3,7 +3,8 @@
 check-sim and compare-sources run hundreds of episodes at 0.1-1x real time. Each result
 is appended as one line the moment it arrives; a killed run loses only the episodes in
 flight, and running the same command again runs only what the log lacks. A torn last
-line (a kill mid-write) is skipped, and a row recorded under other physics (its
+line (a kill mid-write) is skipped, so is a damaged one (not UTF-8, not a row; with a
+DamagedFileWarning): their tasks run again. A row recorded under other physics (its
 `sim_key` is not today's for its terrain) counts as missing, so results of different
 physics are never mixed.
 """
@@ -11,9 +12,11 @@ physics are never mixed.
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
+from .files import DamagedFileWarning
 from .parallel import run_tasks
 
 
@@ -22,13 +25,23 @@ def read_log(path: Path, is_current: Callable[[dict], bool] = lambda row: True) 
     done: dict[str, dict] = {}
     if not path.exists():
         return done
-    for line in path.read_text().splitlines():
+    damaged = 0
+    for line in path.read_bytes().splitlines():
         try:
             row = json.loads(line)
         except json.JSONDecodeError:
             continue  # a torn line left by a killed writer
+        except ValueError:  # not UTF-8: overwritten bytes
+            damaged += 1
+            continue
+        if not isinstance(row, dict) or not isinstance(row.get("task_key"), str):
+            damaged += 1
+            continue
         if is_current(row):
             done[row["task_key"]] = row
+    if damaged:
+        warnings.warn(f"{path}: skipped {damaged} damaged line(s); their tasks run again.", DamagedFileWarning,
+                      stacklevel=2)
     return done
 
 

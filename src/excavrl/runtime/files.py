@@ -97,6 +97,31 @@ def move_aside(path: str | Path, name: str | None = None) -> Path:
     return aside
 
 
+class DamagedFileWarning(UserWarning):
+    """A file excavrl reads back was unreadable; it was set aside and what it recorded is redone."""
+
+
+def read_json_record(path: str | Path, keep_aside: bool = True) -> dict | None:
+    """The JSON object in `path`; None when it is missing, or damaged (truncated, not JSON, not an
+    object): then a DamagedFileWarning names it and, with `keep_aside`, it is moved to
+    `<name>.corrupt`. For records whose loss only means redoing what they record."""
+    import warnings
+
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        record = json.loads(path.read_bytes())
+        if not isinstance(record, dict):
+            raise ValueError(f"a JSON {type(record).__name__}, expected an object")
+    except (OSError, ValueError) as exc:
+        where = f"; moved it aside to {move_aside(path)}" if keep_aside else ""
+        warnings.warn(f"{path} is unreadable ({type(exc).__name__}: {exc}){where}; what it recorded is done "
+                      "again.", DamagedFileWarning, stacklevel=2)
+        return None
+    return record
+
+
 def short_hash(*parts: str | bytes) -> str:
     """The first 16 hex digits of the sha256 of the parts in order (text as UTF-8).
 
