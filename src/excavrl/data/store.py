@@ -24,6 +24,12 @@ links `data` is a real folder and the swap takes two renames (for that instant t
 dataset is missing, never half-written). An incremental update (`sync_dataset`) copies
 the current files into a new hidden folder, appends there and publishes the same way.
 
+Damage: every read checks a dataset's files against its metadata.json (`dataset_damage`).
+`sync_dataset` moves a damaged dataset aside to `<id>/data.corrupt` (kept) and rebuilds it
+from staging (a DatasetRepairWarning); `open_dataset` and `load_episodes` raise
+DamagedDatasetError naming the file and the command that rebuilds it. A staged file that
+does not read as an episode is moved aside to `<name>.corrupt` (StagingWarning).
+
 The schema (every field, shape, dtype and unit) is in docs/data.md; changing it bumps
 `SCHEMA_VERSION`, which every reader checks.
 """
@@ -391,6 +397,7 @@ def sync_dataset(data_dir: DataDirLike, dataset_id: str) -> Path | None:
     of them (a collection committing seeds in increasing order); otherwise the dataset is
     rebuilt from staging. Either way the result equals `rebuild_from_staging`'s, except
     that a staged file changed after it entered the dataset goes unnoticed (rebuild then).
+    A damaged dataset (`dataset_damage`) is first moved aside to `data.corrupt` and rebuilt.
     Returns the dataset folder, or None (nothing written) when nothing is staged.
     """
     dd = as_data_dir(data_dir)
