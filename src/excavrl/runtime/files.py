@@ -1,4 +1,5 @@
-"""Atomic file writes and short content hashes: the one implementation every layer uses.
+"""Atomic file writes, damaged files kept aside, short content hashes: the one implementation
+every layer uses.
 
 A write goes to a unique temporary name in the target's folder, is flushed to disk
 (fsync), then renamed over the target (`os.replace`): a kill or a full disk never leaves
@@ -79,6 +80,46 @@ def fsync_tree(folder: str | Path) -> None:
             with open(path, "rb") as f:
                 os.fsync(f.fileno())
     fsync_dir(folder)
+
+
+def move_aside(path: str | Path, name: str | None = None) -> Path:
+    """Rename a damaged file or folder to `<name>.corrupt` beside it (`<name>.corrupt-2`, -3, ...
+    when taken: an earlier one is never overwritten); `name` defaults to the path's own. Returns
+    the new path. Damaged files are kept for inspection this way, never deleted."""
+    path = Path(path)
+    base = path.parent / f"{name or path.name}.corrupt"
+    aside, n = base, 1
+    while aside.exists() or aside.is_symlink():
+        n += 1
+        aside = base.with_name(f"{base.name}-{n}")
+    os.rename(path, aside)
+    fsync_dir(path.parent)
+    return aside
+
+
+class DamagedFileWarning(UserWarning):
+    """A file excavrl reads back was unreadable; it was set aside and what it recorded is redone."""
+
+
+def read_json_record(path: str | Path, keep_aside: bool = True) -> dict | None:
+    """The JSON object in `path`; None when it is missing, or damaged (truncated, not JSON, not an
+    object): then a DamagedFileWarning names it and, with `keep_aside`, it is moved to
+    `<name>.corrupt`. For records whose loss only means redoing what they record."""
+    import warnings
+
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        record = json.loads(path.read_bytes())
+        if not isinstance(record, dict):
+            raise ValueError(f"a JSON {type(record).__name__}, expected an object")
+    except (OSError, ValueError) as exc:
+        where = f"; moved it aside to {move_aside(path)}" if keep_aside else ""
+        warnings.warn(f"{path} is unreadable ({type(exc).__name__}: {exc}){where}; what it recorded is done "
+                      "again.", DamagedFileWarning, stacklevel=2)
+        return None
+    return record
 
 
 def short_hash(*parts: str | bytes) -> str:
