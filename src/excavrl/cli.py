@@ -64,6 +64,8 @@ SceneOverrides = Annotated[list[str] | None, _opt(
     "Override a scene field, FIELD=VALUE (repeatable), e.g. --scene timestep_s=0.001.")]
 Policy = Annotated[PolicyName, _opt("The policy that drives the bucket.")]
 Seed = Annotated[int, _opt("Episode seed.")]
+CheckpointEvery = Annotated[int | None, _opt("Steps between checkpoints, what a kill can lose (0: only at the end). "
+                                             "Default: the trainer's (IQL/BC 1000, encoders 200).")]
 
 
 @contextmanager
@@ -293,10 +295,11 @@ def reproduce(
 def train_encoders_cmd(
     out: Annotated[str, _opt("Run folder (resumes).")], terrain: Terrains = "training",
     steps: Annotated[int, _opt("Gradient steps of each VAE.")] = 2000, data_dir: DataDir = None,
+    checkpoint_every: CheckpointEvery = None,
 ) -> None:
     """Train the two LSTM auto-encoders (z_t, z_demo), then freeze them."""
     with _errors():
-        commands.train_encoders_run(terrain, steps, out, data_dir)
+        commands.train_encoders_run(terrain, steps, out, data_dir, checkpoint_every)
     console.print(f"encoders in {out}/encoders; diagnostics in {out}/diagnostics.json")
 
 
@@ -309,10 +312,11 @@ def train(
                                  "policy.")] = "training",
     steps: Annotated[int, _opt("Gradient updates.")] = 50_000,
     seed: Annotated[int, _opt("Training seed.")] = 0, data_dir: DataDir = None,
+    checkpoint_every: CheckpointEvery = None,
 ) -> None:
     """Train an IQL or BC policy on the demonstrations of the terrains --terrain names."""
     with _errors():
-        commands.train_policy(algo.value, terrain, steps, seed, encoders, out, data_dir)
+        commands.train_policy(algo.value, terrain, steps, seed, encoders, out, data_dir, checkpoint_every)
     console.print(f"{algo.value} policy in {out} (curves.csv, curves.png, checkpoints/)")
 
 

@@ -75,7 +75,7 @@ def collect_demonstrations(terrain: str, sources: tuple[str, ...], episodes: int
     report = collect(requests, data_folder(data_dir), workers or None)
     wall = time.perf_counter() - t0
     if json_path:
-        transitions = sum(r.get("transitions", 0) for r in report["stats"].values())
+        transitions = report["collected_transitions"]
         write_json_atomic(json_path, {**report, "wall_time_s": wall, "transitions_total": transitions,
                                       "transitions_per_s": transitions / max(wall, 1e-9), "cpu_share": share.result(),
                                       "requests": [r.__dict__ for r in requests], "versions": versions()})
@@ -89,32 +89,44 @@ def collect_table(report: dict):
                       [(name, *[f"{row.get(c, 0):.3g}" for c in cols]) for name, row in report["stats"].items()])
 
 
-def train_encoders_run(terrain: str, steps: int, out: str, data_dir: str | None) -> None:
-    """`excavrl train-encoders`: the two LSTM VAEs on the demonstrations of `terrain`, then frozen."""
+def train_encoders_run(terrain: str, steps: int, out: str, data_dir: str | None,
+                       checkpoint_every: int | None = None) -> None:
+    """`excavrl train-encoders`: the two LSTM VAEs on the demonstrations of `terrain`, then frozen
+    (`checkpoint_every` steps between checkpoints; None: the config's default)."""
     from ..learning import EncoderConfig, train_encoders
 
     arguments.count(steps, "--steps", high=arguments.MAX_UPDATES)
+    cadence = _cadence(checkpoint_every)
     arguments.output_folder(out, "--out")
     set_torch_threads()
-    train_encoders(demonstrations(terrain, data_dir), out, EncoderConfig(steps=steps), progress=True)
+    train_encoders(demonstrations(terrain, data_dir), out, EncoderConfig(steps=steps, **cadence), progress=True)
+
+
+def _cadence(checkpoint_every: int | None) -> dict:
+    if checkpoint_every is None:
+        return {}
+    return {"checkpoint_every": arguments.count(checkpoint_every, "--checkpoint-every", low=0,
+                                                high=arguments.MAX_UPDATES)}
 
 
 def train_policy(algo: str, terrain: str, steps: int, seed: int, encoders: str, out: str,
-                 data_dir: str | None) -> None:
-    """`excavrl train`: IQL or BC on the demonstrations of the terrains `terrain` names."""
+                 data_dir: str | None, checkpoint_every: int | None = None) -> None:
+    """`excavrl train`: IQL or BC on the demonstrations of the terrains `terrain` names
+    (`checkpoint_every` updates between checkpoints; None: the config's default)."""
     from ..learning import BCConfig, IQLConfig, load_encoders, train_bc, train_iql
 
     arguments.count(steps, "--steps", high=arguments.MAX_UPDATES)
     arguments.seed(seed)
+    cadence = _cadence(checkpoint_every)
     arguments.output_folder(out, "--out")
     set_torch_threads()
     eps = demonstrations(terrain, data_dir)
     enc = load_encoders(require_path(encoders, "--encoders", "Train them first (`excavrl train-encoders --out RUN`) "
                                                              "and give RUN or RUN/encoders."))
     if algo == "iql":
-        train_iql(eps, out, IQLConfig(steps=steps, seed=seed), encoders=enc, progress=True)
+        train_iql(eps, out, IQLConfig(steps=steps, seed=seed, **cadence), encoders=enc, progress=True)
     else:
-        train_bc(eps, out, BCConfig(steps=steps, seed=seed), encoders=enc, progress=True)
+        train_bc(eps, out, BCConfig(steps=steps, seed=seed, **cadence), encoders=enc, progress=True)
 
 
 def finetune_policy(policy: str, out: str, terrain: str, rounds: int, demos: int, seed: int,

@@ -37,7 +37,7 @@ from ..data.episodes import DEMO_SOURCES
 from ..envs import PenetrationConfig
 from ..learning.ablations import get_ablation
 from ..runtime.executor import current_executor, record_tasks
-from ..runtime.files import read_json_record, short_hash, write_json_atomic
+from ..runtime.files import move_aside, read_json_record, short_hash, write_json_atomic
 from ..runtime.parallel import default_workers, run_tasks
 from ..runtime.provenance import CPUShare, TreeMemory, code_version, versions
 from .config import ReproduceConfig
@@ -73,11 +73,13 @@ class Pipeline:
         self.out = Path(self.out).resolve()
 
     # --------------------------------------------------------------- stage bookkeeping
-    def _stage(self, name: str, key: dict, fn, folder_key: dict | None = None) -> dict:
+    def _stage(self, name: str, key: dict, fn, folder_key: dict | None = None, intact: tuple[str, ...] = ()) -> dict:
         """Run `fn(folder)` unless the stage's recorded hash matches; returns its record.
 
         The stage folder is cleared first when it holds outputs of other inputs
-        (`folder_key`, default all of `key`): never a mix of two configs.
+        (`folder_key`, default all of `key`): never a mix of two configs. `intact`: the
+        outputs (in the stage folder; JSON files or checkpoint folders) later stages read:
+        one missing or damaged is kept aside and the stage runs again (resuming its work).
         """
         code = code_version()
         # The code is an input too, unless the user keeps other code's results on purpose.
@@ -89,14 +91,18 @@ class Pipeline:
         folder = self.out / name
         record = read_json_record(marker)  # a damaged marker is kept aside: the stage runs again
         if record is not None:
-            if record.get("hash") == h:
+            damaged = self._damaged_outputs(folder, intact) if record.get("hash") == h else []
+            if damaged:
+                self.log(f"stage {name}: {'; '.join(damaged)}: running it again")
+            elif record.get("hash") == h:
                 theirs = (record.get("code") or {}).get("source_hash")
                 other = "" if theirs == code["source_hash"] else f", computed by other code ({theirs or 'unrecorded'})"
                 self.log(f"stage {name}: up to date (inputs {h}{other}), skipped")
                 self.records[name] = record
                 self.skipped.add(name)
                 return record
-            self.log(f"stage {name}: its inputs changed, running it again")
+            else:
+                self.log(f"stage {name}: its inputs changed, running it again")
             marker.unlink()
         if folder.exists() and (folder / ".inputs").exists() and (folder / ".inputs").read_text() != fh:
             shutil.rmtree(folder)  # outputs of other settings: never mix them with these
@@ -119,6 +125,24 @@ class Pipeline:
         self.records[name] = record
         write_json_atomic(marker, record)
         return record
+
+    @staticmethod
+    def _damaged_outputs(folder: Path, intact: tuple[str, ...]) -> list[str]:
+        """What is wrong with each of a finished stage's `intact` outputs (damaged ones moved aside)."""
+        from ..learning.checkpoint import checkpoint_damage
+
+        found = []
+        for rel in intact:
+            path = folder / rel
+            if not path.exists():
+                found.append(f"{path} is missing")
+            elif path.suffix == ".json":
+                if read_json_record(path) is None:  # warns, and keeps the damaged file aside
+                    found.append(f"{path} was damaged")
+            elif (damage := checkpoint_damage(path)) is not None:
+                found.append(f"{path}: {damage}")
+                move_aside(path)
+        return found
 
     # --------------------------------------------------------------- stages
     def data(self) -> dict:
@@ -166,7 +190,7 @@ class Pipeline:
             train_encoders(eps, folder, cfg, progress=True)
             return {"path": str(folder / "encoders")}
 
-        return self._stage("encoders", key, run)
+        return self._stage("encoders", key, run, intact=("encoders", "diagnostics.json"))
 
     def policy_dir(self, kind: str, terrain: str | None, seed: int) -> Path:
         stage = "finetune" if kind.endswith("_finetuned") else "policies"
@@ -354,7 +378,7 @@ class Pipeline:
             write_json_atomic(folder / "cells.json", cells)
             return {"cells": str(folder / "cells.json")}
 
-        return self._stage("evaluate", key, run)
+        return self._stage("evaluate", key, run, intact=("cells.json",))
 
     def filmstrips(self) -> dict:
         from .evaluate import eval_seeds
