@@ -205,7 +205,7 @@ class Runner:
 def is_debris(path: Path) -> bool:
     """A temporary file or folder of a write in flight, a hidden build `data` does not use, a file set aside."""
     name = path.name
-    if name.endswith((".tmp", ".corrupt")):
+    if name.endswith(".tmp") or re.search(r"\.corrupt(-\d+)?$", name):
         return True
     if name.startswith(".data-") or name.startswith(".data.") or name.startswith(".link-"):
         link = path.parent / "data"
@@ -221,7 +221,8 @@ def walk(root: Path) -> tuple[dict[str, Path], list[str]]:
         for name in list(dirnames) + filenames:
             if is_debris(here / name):
                 debris.append(str((here / name).relative_to(root)))
-        dirnames[:] = [d for d in dirnames if not d.startswith(".")]  # published builds are read through `data`
+        # published builds are read through `data`; a folder set aside is debris, not read
+        dirnames[:] = [d for d in dirnames if not d.startswith(".") and not is_debris(here / d)]
         for name in filenames:
             if not name.startswith(".") and not is_debris(here / name):
                 files[str((here / name).relative_to(root))] = here / name
@@ -486,6 +487,17 @@ def damage(path: Path, rng: np.random.Generator) -> str:
     return f"{len(at)} bytes flipped"
 
 
+def set_aside_only(found: list[str], target: Path, folder: Path) -> tuple[list[str], str]:
+    """A finished run's older checkpoint that was damaged is moved aside, not trained again (the
+    final weights are intact): its absence is then the only difference. (differences left, note)"""
+    step = target.parent
+    if not step.name.startswith("step_") or not list(step.parent.glob(step.name + ".corrupt*")):
+        return found, ""
+    rel = str(step.relative_to(folder)) + "/"
+    left = [f for f in found if not (f.startswith(rel) and f.endswith(" only in the reference"))]
+    return left, (" (an older checkpoint set aside)" if len(left) < len(found) else "")
+
+
 def corrupt_case(case: Case, refs: References, root: Path, runner: Runner, rng: np.random.Generator, log) -> dict:
     """Damage one file of a copy of `case.job`'s reference, run the consumer, judge what it did.
 
@@ -518,7 +530,8 @@ def corrupt_case(case: Case, refs: References, root: Path, runner: Runner, rng: 
         row.update(outcome="traceback", error=(raised or [a.tail(1)])[-1][:300])
     elif a.rc == 0:
         found = compare(refs.get(what), out, {**aliases, **refs.aliases()}) + unreadable(out)
-        good = "repaired" if case.consumer == "rerun" else "correct result"
+        found, kept_aside = set_aside_only(found, target, folder)
+        good = ("repaired" if case.consumer == "rerun" else "correct result") + kept_aside
         row.update(outcome=good if not found else "wrong result", differences=found[:10], passed=not found)
     elif errors:
         named = any(str(target.name) in e or str(target.parent) in e for e in errors)
@@ -605,9 +618,9 @@ def print_tables(report: dict) -> None:
             for line in (r["errors"] + r["differences"][:5] + r["corrupt"][:5] + r["orphans"][:3]):
                 print(f"    {line}")
     if report["corrupt"]:
-        print(f"\n{'damaged file':<32}{'consumer':<16}{'outcome':<16}passed")
+        print(f"\n{'damaged file':<32}{'consumer':<16}{'outcome':<50}passed")
         for r in report["corrupt"]:
-            print(f"{r['name']:<32}{r['consumer']:<16}{r['outcome']:<16}{'yes' if r['passed'] else 'NO'}")
+            print(f"{r['name']:<32}{r['consumer']:<16}{r['outcome']:<50}{'yes' if r['passed'] else 'NO'}")
             detail = r.get("error") or (r.get("last_lines", "") if not r["passed"] else "")
             if detail:
                 print(f"    {r.get('file', '')} ({r.get('damage', '')}): {detail[:200]}")

@@ -32,6 +32,29 @@ def test_stage_runs_once_per_input_hash_and_clears_other_outputs(tmp_path):
     assert not (tmp_path / "demo" / "stale.txt").exists()  # never mixed with outputs of other inputs
 
 
+def test_a_finished_stage_whose_read_outputs_are_damaged_runs_again(tmp_path):
+    # Later stages read cells.json (and the encoders): a damaged or missing one is not trusted
+    # because the stage's marker says done; it is kept aside and the stage runs again.
+    log, calls = [], []
+    pipe = _pipe(tmp_path, log)
+
+    def fn(folder):
+        calls.append(folder)
+        (folder / "cells.json").write_text(json.dumps({"n": len(calls)}))
+        return {}
+
+    pipe._stage("evaluate", {"a": 1}, fn, intact=("cells.json",))
+    (tmp_path / "evaluate" / "cells.json").write_bytes(b'{"n": 1')  # truncated
+    with pytest.warns(UserWarning, match="cells.json"):
+        pipe._stage("evaluate", {"a": 1}, fn, intact=("cells.json",))
+    assert len(calls) == 2 and json.loads((tmp_path / "evaluate" / "cells.json").read_text()) == {"n": 2}
+    assert (tmp_path / "evaluate" / "cells.json.corrupt").read_bytes() == b'{"n": 1'
+    (tmp_path / "evaluate" / "cells.json").unlink()
+    pipe._stage("evaluate", {"a": 1}, fn, intact=("cells.json",))
+    assert len(calls) == 3 and any("cells.json is missing" in m for m in log)
+    pipe._stage("evaluate", {"a": 1}, fn, intact=("cells.json",))
+    assert len(calls) == 3  # intact again: skipped
+
 def test_a_stage_computed_by_other_code_runs_again_unless_kept(tmp_path, monkeypatch):
     from excavrl.pipeline import reproduce
     from excavrl.report.report import code_summary

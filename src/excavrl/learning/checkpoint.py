@@ -300,21 +300,25 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
 def resume_checkpoint(run_dir: str | Path) -> Path | None:
     """The newest intact checkpoint of a run (None: there is none), for a run to resume from.
 
-    Removes the leftovers of killed writes first (`remove_leftovers`). Each newer
-    checkpoint that is damaged (or lacks a file) is moved aside to `step_<N>.corrupt`,
-    kept, with a CheckpointWarning; the run then continues from the older one it keeps
-    and, training being deterministic, ends with the same weights.
+    Removes the leftovers of killed writes first (`remove_leftovers`). Every kept
+    checkpoint is verified: a damaged one (or one lacking a file) is moved aside to
+    `step_<N>.corrupt`, kept, with a CheckpointWarning; the run then continues from the
+    newest intact one and, training being deterministic, ends with the same weights. An
+    older one is verified too: it is what a later damage would fall back to.
     """
     remove_leftovers(run_dir)
+    newest = None
     for _, path in reversed(_step_dirs(run_dir)):
         reason = checkpoint_damage(path)
         if reason is None:
-            return path
+            newest = newest or path
+            continue
         aside = move_aside(path)
-        warnings.warn(f"The checkpoint {path} is damaged ({reason}); moved it aside to {aside} and resuming from "
-                      "the newest intact checkpoint before it (or from the start if there is none).",
+        then = ("resuming from the newest intact checkpoint before it (or from the start if there is none)"
+                if newest is None else f"the run goes on from {newest}")
+        warnings.warn(f"The checkpoint {path} is damaged ({reason}); moved it aside to {aside}; {then}.",
                       CheckpointWarning, stacklevel=2)
-    return None
+    return newest
 
 
 def remove_leftovers(run_dir: str | Path) -> list[Path]:
