@@ -94,9 +94,9 @@ BAD = [
 def test_bad_input_is_refused_before_any_work(place, args, named):
     before = _tree(place)
     result = runner.invoke(app, args.split())
-    text = " ".join(result.output.split())  # rich wraps long messages
+    text = " ".join(result.output.split())  # rich wraps long messages, within words too
     assert result.exit_code == 2, result.output
-    assert named in text or named in result.output, result.output
+    assert named in text or named.replace(" ", "") in "".join(result.output.split()), result.output
     assert "Traceback" not in result.output
     assert _tree(place) == before  # nothing written, nothing overwritten
 

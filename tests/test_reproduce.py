@@ -240,6 +240,7 @@ def test_another_held_out_terrain_reruns_finetuning_but_not_the_encoders_or_poli
     monkeypatch.setattr(collect, "remove_stale", lambda reqs, folder: [])
     monkeypatch.setattr(learning, "train_encoders", lambda *a, **k: None)
     monkeypatch.setattr(reproduce, "run_tasks", lambda *a, **k: [])
+    monkeypatch.setattr(reproduce.Pipeline, "_damaged_outputs", staticmethod(lambda folder, intact: []))  # none made
 
     def skipped(held_out):
         log = []
