@@ -52,19 +52,16 @@ def test_compare_finds_one_ulp_and_ignores_only_the_listed_fields(chaos, tmp_pat
 
 def test_kills_and_damaged_files_at_a_reduced_size(tmp_path):
     """Two hard kills of collect and of train-encoders, each chain rerun to the end and identical to
-    an uninterrupted run; two damaged files, one repaired and one a clear error.
-
-    Only the corrupt cases that pass today run here: a damaged staged episode (.npz), Minari
-    dataset (.hdf5), checkpoint (.safetensors), stage record or results.json still ends in a
-    traceback, an unclear error or a wrong result (`python scripts/chaos.py --mode corrupt`
-    lists them) until damaged files are detected where they are read."""
+    an uninterrupted run; three damaged files: a staged episode and a dataset's metadata.json,
+    repaired by the rerun, and the encoders' weights, a clear error. The other cases need the
+    train, finetune and reproduce references (minutes): `python scripts/chaos.py` runs them all."""
     report_path = tmp_path / "chaos.json"
     proc = subprocess.run([sys.executable, str(SCRIPT), "--kills", "4", "--jobs", "collect,train-encoders",
-                           "--cases", "metadata,encoders", "--out", str(tmp_path / "runs"), "--json",
+                           "--cases", "npz,metadata,encoders", "--out", str(tmp_path / "runs"), "--json",
                            str(report_path)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     report = json.loads(report_path.read_text())
     assert [(r["job"], r["kills"], r["identical"], r["corrupt"], r["orphans"]) for r in report["kill"]] == [
         ("collect", 2, True, [], []), ("train-encoders", 2, True, [], [])]
-    assert [(r["case"], r["outcome"]) for r in report["corrupt"]] == [("metadata", "repaired"),
-                                                                      ("encoders", "clear error")]
+    assert [(r["case"], r["outcome"]) for r in report["corrupt"]] == [
+        ("npz", "repaired"), ("metadata", "repaired"), ("encoders", "clear error")]
