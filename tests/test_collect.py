@@ -22,6 +22,9 @@ def test_seeds_are_fixed_by_request_and_errors_name_the_field():
         CollectionRequest("sand", "joystick", 3)
     with pytest.raises(ValueError, match="Unknown terrain"):
         CollectionRequest("gravel", "scripted", 3)
+    assert len(CollectionRequest("sand", "scripted", 1, 999_999).seeds()) == 1  # the range's last seed
+    with pytest.raises(ValueError, match="seed=999999, episodes=2"):  # would reach into the teleop range
+        CollectionRequest("sand", "scripted", 2, 999_999)
 
 
 def test_same_data_with_one_or_two_workers(tmp_path, monkeypatch):

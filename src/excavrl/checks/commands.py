@@ -33,7 +33,7 @@ def bench_sim(terrain: str, episodes: int, workers: int, json_path: str | None, 
     from .bench_sim import bench_sim as run
 
     arguments.count(episodes, "--episodes")
-    arguments.count(workers, "--workers", high=4096)
+    arguments.count(workers, "--workers", high=arguments.MAX_WORKERS)
     arguments.output_file(json_path, "--json")
     report = run(select_terrains(terrain), episodes, json_path, workers, compare=compare,
                  scene_overrides=parse_overrides(scene))
@@ -45,7 +45,7 @@ def bench_beds(terrain: str, scene: list[str] | None, still_seconds: float, json
     from .bench_beds import bench_beds as run
     from .bench_beds import parse_overrides
 
-    if not 0 < still_seconds <= 600:
+    if not 0 < still_seconds <= 600:  # 10 min of simulated rest: 20x the default, far past a settled bed's drift
         raise ValueError(f"--still-seconds {still_seconds}: give a time in s, > 0 and at most 600.")
     arguments.output_file(json_path, "--json")
     report = run(select_terrains(terrain), json_path, parse_overrides(scene), still_seconds)
@@ -56,7 +56,7 @@ def bench_train(threads: int, json_path: str | None) -> tuple[dict, list]:
     """`excavrl bench train`: IQL updates per second and GFLOP/s against the measured matmul peak."""
     from .bench_train import bench_train as run
 
-    arguments.count(threads, "--threads", high=1024)
+    arguments.count(threads, "--threads", high=arguments.MAX_WORKERS)
     arguments.output_file(json_path, "--json")
     report = run(threads=threads)
     if json_path:

@@ -19,7 +19,7 @@ import numpy as np
 
 from ..envs.config import physics_key
 from ..runtime.parallel import default_workers, env_for, run_tasks
-from ..runtime.seeds import SCRIPTED_SEED_BASE, TELEOP_SEED_BASE
+from ..runtime.seeds import SCRIPTED_SEED_BASE, SEED_RANGE_WIDTH, TELEOP_SEED_BASE
 from ..terrains import TRAINING_TERRAINS, get_terrain
 from .episodes import DEMO_SOURCES
 from .recording import record_episode
@@ -55,6 +55,10 @@ class CollectionRequest:
             raise ValueError(f"episodes={self.episodes} must be >= 0.")
         if self.base_seed < 0:
             raise ValueError(f"seed={self.base_seed} must be >= 0.")
+        if self.base_seed + self.episodes > SEED_RANGE_WIDTH:  # also what keeps seeds() a sane size
+            raise ValueError(f"seed={self.base_seed}, episodes={self.episodes}: a dataset's seeds run from seed to "
+                             f"seed + episodes - 1 inside a range of {SEED_RANGE_WIDTH:,} (beyond it they are "
+                             f"another source's beds); give seed + episodes <= {SEED_RANGE_WIDTH:,}.")
 
     def seeds(self) -> list[int]:
         offset = self.base_seed + (TELEOP_SEED_BASE if self.source == "teleop" else SCRIPTED_SEED_BASE)

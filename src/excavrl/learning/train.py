@@ -13,7 +13,6 @@ must use the same.
 from __future__ import annotations
 
 import json
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +22,7 @@ import torch
 
 from ..data.episodes import ACT_DIM, OBS_DIM, OBS_NAMES, Episode
 from ..primitives import PARAMETER_NAMES
-from ..runtime.files import move_aside, short_hash, write_json_atomic
+from ..runtime.files import read_json_record, short_hash, write_json_atomic
 from ..runtime.progress import progress_bar
 from . import checkpoint as ckpt
 from .bc import BCAgent, BCConfig
@@ -99,32 +98,16 @@ def _write_config(out_dir: Path, config: dict, resume: bool) -> None:
     """
     path = out_dir / "config.json"
     config = json.loads(json.dumps(config))  # as JSON holds it (tuples -> lists)
-    if resume and path.exists():
-        try:
-            old = json.loads(path.read_text())
-            if not isinstance(old, dict):
-                raise ValueError(f"a JSON {type(old).__name__}, expected an object")
-        except (OSError, ValueError) as exc:
-            aside = move_aside(path)
-            warnings.warn(f"{path} is unreadable ({exc}); moved it aside to {aside} and wrote this run's "
-                          "configuration.", ckpt.CheckpointWarning, stacklevel=3)
-        else:
-            if _without_cadence(old) != _without_cadence(config):
-                diff = sorted(k for k in set(old) | set(config)
-                              if _without_cadence(old).get(k) != _without_cadence(config).get(k))
-                raise ValueError(f"{out_dir}: this run was started with a different configuration (differs in "
-                                 f"{', '.join(diff)}, see {path}); use a new out_dir or resume=False to start "
-                                 "over.")
-            return
+    old = read_json_record(path, warning=ckpt.CheckpointWarning) if resume else None  # damaged: kept aside
+    if old is not None:
+        mine, theirs = _without_cadence(config), _without_cadence(old)
+        if mine != theirs:
+            diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+            raise ValueError(f"{out_dir}: this run was started with a different configuration (differs in "
+                             f"{', '.join(diff)}, see {path}); use a new out_dir or resume=False to start "
+                             "over.")
+        return
     write_json_atomic(path, config)
-
-
-def _read_config(out_dir: Path) -> dict | None:
-    """The run's config.json, or None where it is missing or unreadable."""
-    try:
-        return json.loads((out_dir / "config.json").read_text())
-    except (OSError, ValueError):
-        return None
 
 
 def _weights_fingerprint(agent: Agent) -> str:
@@ -484,7 +467,7 @@ def finetune(agent: IQLAgent, collect: Callable[[Policy, int], list[Episode]], e
     if ckpt.checkpoints(out_dir):
         # Fine-tuning does not resume (its online episodes are not kept): the same fine-tuning
         # again (killed, or finished) starts over; another one is refused rather than mixed in.
-        if _read_config(out_dir) != json.loads(json.dumps(config)):
+        if read_json_record(out_dir / "config.json", keep_aside=False) != json.loads(json.dumps(config)):
             raise ValueError(f"finetune: {out_dir} already holds checkpoints of another fine-tuning (its config.json "
                              "differs); give it a new folder.")
         _clear_run(out_dir)

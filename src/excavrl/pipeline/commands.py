@@ -16,6 +16,7 @@ from ..runtime import arguments
 from ..runtime.files import require_path, write_json_atomic
 from ..runtime.parallel import default_workers
 from ..runtime.provenance import CPUShare, versions
+from ..runtime.seeds import ONLINE_SEEDS_PER_TRAINING_SEED
 from ..runtime.tables import text_table
 from ..terrains.select import one_terrain, select_terrains
 
@@ -63,10 +64,6 @@ def collect_demonstrations(terrain: str, sources: tuple[str, ...], episodes: int
     from ..data.collect import CollectionRequest, collect, paper_requests
 
     arguments.count(episodes, "--episodes", low=0)
-    if not 0 <= seed <= arguments.MAX_EPISODES - episodes:
-        raise ValueError(f"--seed {seed} --episodes {episodes}: a dataset's seeds run from seed to seed + episodes - "
-                         f"1 inside a range of {arguments.MAX_EPISODES:,} (beyond it they are another source's "
-                         f"beds); give a seed from 0 to {arguments.MAX_EPISODES - episodes:,}.")
     arguments.workers(workers)
     arguments.output_file(json_path, "--json")
     requests = (paper_requests(seed) if paper else
@@ -140,8 +137,9 @@ def finetune_policy(policy: str, out: str, terrain: str, rounds: int, demos: int
 
     require_path(policy, "--policy", "Give an IQL run or checkpoint folder (from `excavrl train --algo iql`).")
     one_terrain(terrain)
-    arguments.count(rounds, "--rounds", high=100_000)
-    arguments.count(demos, "--demos", high=100_000)
+    # One online episode per round, seeded from a range of ONLINE_SEEDS_PER_TRAINING_SEED (runtime.seeds).
+    arguments.count(rounds, "--rounds", high=ONLINE_SEEDS_PER_TRAINING_SEED)
+    arguments.count(demos, "--demos")
     arguments.seed(seed)
     arguments.output_folder(out, "--out")
     agent, enc, meta = load_agent(policy)
@@ -311,7 +309,7 @@ def render(terrain: str, policy: str, out: str, seed: int, steps: int, frames: i
     one_terrain(terrain)
     arguments.seed(seed)
     arguments.count(steps, "--steps", low=0)
-    arguments.count(frames, "--frames", high=1000)
+    arguments.count(frames, "--frames", high=1000)  # a filmstrip of more frames is no longer a picture
     if Path(out).suffix.lower() in (".png", ".mp4"):
         arguments.output_file(out, "--out")
     else:
@@ -326,7 +324,7 @@ def teleop(terrain: str, episodes: int, data_dir: str | None) -> str:
     from ..data.teleop import run_teleop
 
     one_terrain(terrain)
-    arguments.count(episodes, "--episodes", high=1000)
+    arguments.count(episodes, "--episodes")
     paths = run_teleop(terrain, episodes, data_folder(data_dir))
     return (f"saved {len(paths)} episodes; build the datasets with `excavrl collect --terrain {terrain} "
             "--source teleop --episodes 0`")

@@ -91,18 +91,17 @@ class Pipeline:
         folder = self.out / name
         record = read_json_record(marker)  # a damaged marker is kept aside: the stage runs again
         if record is not None:
-            damaged = self._damaged_outputs(folder, intact) if record.get("hash") == h else []
-            if damaged:
+            if record.get("hash") != h:
+                self.log(f"stage {name}: its inputs changed, running it again")
+            elif damaged := self._damaged_outputs(folder, intact):
                 self.log(f"stage {name}: {'; '.join(damaged)}: running it again")
-            elif record.get("hash") == h:
+            else:
                 theirs = (record.get("code") or {}).get("source_hash")
                 other = "" if theirs == code["source_hash"] else f", computed by other code ({theirs or 'unrecorded'})"
                 self.log(f"stage {name}: up to date (inputs {h}{other}), skipped")
                 self.records[name] = record
                 self.skipped.add(name)
                 return record
-            else:
-                self.log(f"stage {name}: its inputs changed, running it again")
             marker.unlink()
         if folder.exists() and (folder / ".inputs").exists() and (folder / ".inputs").read_text() != fh:
             shutil.rmtree(folder)  # outputs of other settings: never mix them with these

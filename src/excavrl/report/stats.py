@@ -201,19 +201,13 @@ def jamming_free_difference(a: Sequence[dict], b: Sequence[dict], thresholds: Se
     th = np.asarray(thresholds, dtype=float)
     diff = jamming_free_rate(a, th) - jamming_free_rate(b, th)
     rng = np.random.default_rng(seed)
+    # Each side's trial indices by terrain (`_strata`), drawn with replacement within each.
+    sa, sb = (_strata(np.arange(len(x)), [t.get("terrain") for t in x])[1] for x in (a, b))
 
-    def strata(trials):
-        by: dict = {}
-        for t in trials:
-            by.setdefault(t.get("terrain"), []).append(t)
-        return list(by.values())
+    def resample(trials, groups):
+        return [trials[i] for g in groups for i in g[rng.integers(0, g.size, g.size)]]
 
-    sa, sb = strata(a), strata(b)
-
-    def resample(groups):
-        return [g[i] for g in groups for i in rng.integers(0, len(g), len(g))]
-
-    deviation = np.array([np.max(np.abs(jamming_free_rate(resample(sa), th) - jamming_free_rate(resample(sb), th)
+    deviation = np.array([np.max(np.abs(jamming_free_rate(resample(a, sa), th) - jamming_free_rate(resample(b, sb), th)
                                         - diff)) for _ in range(n_boot)])
     return diff, float(np.quantile(deviation, confidence))
 

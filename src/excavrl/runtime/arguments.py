@@ -17,6 +17,8 @@ from .seeds import SEED_RANGE_WIDTH
 MAX_EPISODES = SEED_RANGE_WIDTH
 # The largest count of gradient updates: 100 times the 1M of the reference IQL's runs.
 MAX_UPDATES = 100_000_000
+# The most worker processes or threads one command starts: more than a single host has CPUs.
+MAX_WORKERS = 4096
 # Seeds feed numpy's SeedSequence, gymnasium's reset and torch.manual_seed; 0..2**32-1 is
 # the range every one of them accepts.
 MAX_SEED = 2**32 - 1
@@ -31,7 +33,7 @@ def count(value: int, option: str, low: int = 1, high: int = MAX_EPISODES) -> in
 
 def workers(value: int, option: str = "--workers") -> int:
     """A worker count where 0 means the default (the CPUs this process may use)."""
-    if not 0 <= value <= 4096:
+    if not 0 <= value <= MAX_WORKERS:
         raise ValueError(f"{option} {value}: give 1 or more workers, or 0 for one per CPU this process may use.")
     return value
 

@@ -101,10 +101,11 @@ class DamagedFileWarning(UserWarning):
     """A file excavrl reads back was unreadable; it was set aside and what it recorded is redone."""
 
 
-def read_json_record(path: str | Path, keep_aside: bool = True) -> dict | None:
+def read_json_record(path: str | Path, keep_aside: bool = True,
+                     warning: type[Warning] = DamagedFileWarning) -> dict | None:
     """The JSON object in `path`; None when it is missing, or damaged (truncated, not JSON, not an
-    object): then a DamagedFileWarning names it and, with `keep_aside`, it is moved to
-    `<name>.corrupt`. For records whose loss only means redoing what they record."""
+    object): then a `warning` names it and, with `keep_aside`, it is moved to `<name>.corrupt`.
+    For records whose loss only means redoing what they record."""
     import warnings
 
     path = Path(path)
@@ -117,7 +118,7 @@ def read_json_record(path: str | Path, keep_aside: bool = True) -> dict | None:
     except (OSError, ValueError) as exc:
         where = f"; moved it aside to {move_aside(path)}" if keep_aside else ""
         warnings.warn(f"{path} is unreadable ({type(exc).__name__}: {exc}){where}; what it recorded is done "
-                      "again.", DamagedFileWarning, stacklevel=2)
+                      "again.", warning, stacklevel=2)
         return None
     return record
 
