@@ -69,6 +69,10 @@ def test_corrupt_stale_and_tampered_strips_are_refused_and_rebuilt(tmp_cache):
     wrong.write_bytes(good)
     with pytest.raises(BedCacheError, match="stale"):
         load_strip(wrong, spec, SMALL, 5)
+    with pytest.warns(UserWarning, match="stale"):
+        get_strip(spec, SMALL, 5)  # a whole file of another strip: replaced, not kept as damaged
+    assert not wrong.with_name(wrong.name + ".corrupt").exists()
+    load_strip(wrong, spec, SMALL, 5)
     with np.load(path) as f:
         arrays = {k: f[k] for k in f.files}
     arrays["pos"] = arrays["pos"] + 0.001

@@ -157,6 +157,10 @@ class BedCacheError(RuntimeError):
     """A cached strip that cannot be trusted (corrupt, stale or of another spec)."""
 
 
+class StaleBedError(BedCacheError):
+    """A whole cached strip of another format or spec: replaced, not kept aside as damaged."""
+
+
 def load_strip(path: Path, spec: TerrainSpec, cfg: SceneConfig, strip: int) -> Strip:
     try:
         with np.load(path, allow_pickle=False) as f:
@@ -168,7 +172,7 @@ def load_strip(path: Path, spec: TerrainSpec, cfg: SceneConfig, strip: int) -> S
                 "spec_version": spec.spec_version, "config_key": _config_key(spec, cfg)}
     for key, value in expected.items():
         if meta.get(key) != value:
-            raise BedCacheError(f"{path}: stale ({key}={meta.get(key)!r}, expected {value!r})")
+            raise StaleBedError(f"{path}: stale ({key}={meta.get(key)!r}, expected {value!r})")
     if meta.get("checksum") != _checksum(arrays):
         raise BedCacheError(f"{path}: checksum mismatch (corrupt file)")
     try:
@@ -200,6 +204,8 @@ def get_strip(spec: TerrainSpec, cfg: SceneConfig, strip: int, use_cache: bool =
         if path.exists():
             try:
                 return load_strip(path, spec, cfg, strip)
+            except StaleBedError as exc:
+                warnings.warn(f"Rebuilding bed strip: {exc}; settling it again.", stacklevel=2)
             except BedCacheError as exc:
                 aside = move_aside(path)
                 warnings.warn(f"Rebuilding bed strip: {exc}; settling it again (the same bed: settling is "
