@@ -132,3 +132,37 @@ def test_collect_json_reports_throughput_and_the_hosts_steal(tmp_path):
     assert report["collected"] == 2 and report["transitions_total"] > 2
     assert report["transitions_per_s"] == pytest.approx(report["transitions_total"] / report["wall_time_s"])
     assert set(report["cpu_share"]) == {"steal_fraction", "busy_fraction"}
+
+
+def test_copy_recorded_takes_only_episodes_this_excavrl_would_record(tmp_path):
+    """A copy from another data folder (the shipped datasets) is the episode a collect would
+    simulate: same key, physics and demonstrator; anything else stays behind, the source untouched."""
+    import dataclasses
+
+    from excavrl.data.collect import copy_recorded
+    from excavrl.data.episodes import save_npz
+
+    shipped, run = tmp_path / "shipped", tmp_path / "run"
+    collect([CollectionRequest("sand", "scripted", 3)], shipped, workers=1)
+    src = store.DataDir(shipped)
+    ep1 = store.staged_episodes(shipped, "sand", "scripted")[1]
+    save_npz(dataclasses.replace(ep1, meta={**ep1.meta, "physics_key": "other"}),
+             src.episode_path("sand", "scripted", 1))
+    src.episode_path("sand", "scripted", 2).write_bytes(b"truncated")
+    before = {p: p.read_bytes() for p in shipped.rglob("*") if p.is_file()}
+
+    report = copy_recorded([CollectionRequest("sand", "scripted", 4)], shipped, run)
+    assert (report["copied"], report["not_copied"]) == (1, 2)  # seed 3 is not there: nothing to say
+    assert "physics_key" in report["why"] and "ep_1.npz" in report["why"]
+    assert sorted(p.name for p in store.DataDir(run).staging_dir("sand", "scripted").iterdir()) == ["ep_0.npz"]
+    assert {p: p.read_bytes() for p in shipped.rglob("*") if p.is_file()} == before
+    assert copy_recorded([CollectionRequest("sand", "scripted", 4)], shipped, run)["copied"] == 0  # already there
+    assert copy_recorded([CollectionRequest("sand", "scripted", 4)], tmp_path / "nowhere", run)["copied"] == 0
+
+    collect([CollectionRequest("sand", "scripted", 3)], run, workers=1)  # the rest simulated: the same episodes
+    fresh = tmp_path / "fresh"
+    collect([CollectionRequest("sand", "scripted", 3)], fresh, workers=1)
+    for a, b in zip(store.staged_episodes(run, "sand", "scripted"), store.staged_episodes(fresh, "sand", "scripted"),
+                    strict=True):
+        np.testing.assert_array_equal(a.observations, b.observations)
+        np.testing.assert_array_equal(a.actions, b.actions)

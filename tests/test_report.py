@@ -339,6 +339,24 @@ def test_claims_not_measured_without_their_methods():
     assert claims[1]["verdict"] == HOLDS
 
 
+def test_a_run_of_some_methods_says_which_and_measures_only_their_claims(tmp_path):
+    results = make_results()
+    kept = ("vertical_downward", "bc", "iql")
+    results["cells"] = {t: {m: c for m, c in row.items() if m in kept} for t, row in results["cells"].items()}
+    results["methods"] = list(kept)
+    _write(tmp_path, results)
+    report = write_report(tmp_path, n_boot=N_BOOT)
+    verdicts = {c["id"]: c["verdict"] for c in report["claims"]}
+    assert verdicts[1] == HOLDS and verdicts[2] == HOLDS
+    assert {verdicts[i] for i in (0, 3, 4, 5, 6)} == {NOT_MEASURED}
+    text = (tmp_path / "report.md").read_text()
+    assert "this run evaluated Vertically downward, Behavioral cloning, Offline RL π_j (IQL) only" in text
+    assert "left out Best fixed action" in text and "Methods: this run" in (tmp_path / "report.html").read_text()
+    _write(tmp_path, make_results())  # every method: no such line
+    write_report(tmp_path, n_boot=N_BOOT)
+    assert "Methods: this run" not in (tmp_path / "report.md").read_text()
+
+
 def test_a_partly_measured_claim_is_not_measured_unless_already_decided():
     results = make_results()
     del results["cells"]["sand"]["bc"]  # 4 of 5 terrains measured, IQL wins on each: "all 5" undecided

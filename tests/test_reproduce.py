@@ -1,6 +1,7 @@
 """The reproduction pipeline: stage skipping by input hash, and the tiny preset end to end with a resume."""
 
 import csv
+import dataclasses
 import json
 from pathlib import Path
 
@@ -128,6 +129,48 @@ def test_config_errors_name_the_field():
     with pytest.raises(ValueError, match="both a training and a held-out"):
         ReproduceConfig("x", ("sand",), ("sand",), scripted_episodes=2, teleop_episodes=0, demo_k=1,
                         train_seeds=(0,), encoder_steps=1, iql_steps=1, bc_steps=1, finetune_rounds=1, eval_trials=1)
+    with pytest.raises(ValueError, match="unknown method.*'sac'.*valid: vertical_downward"):
+        dataclasses.replace(preset("tiny"), methods=("iql", "sac"))
+    with pytest.raises(ValueError, match="methods=\\[\\]: empty"):
+        dataclasses.replace(preset("tiny"), methods=())
+
+
+def test_a_config_file_names_demonstrations_relative_to_its_folder(tmp_path):
+    from excavrl.pipeline.config import load_config, preset_path
+
+    (tmp_path / "cfg").mkdir()
+    text = preset_path("tiny").read_text() + 'demonstrations_from = "../shipped"\n'
+    (tmp_path / "cfg" / "run.toml").write_text(text)
+    assert load_config(tmp_path / "cfg" / "run.toml").demonstrations_from == str((tmp_path / "shipped").resolve())
+    assert Path(preset("quick").demonstrations_from, "staging").is_dir()  # the shipped datasets, in the checkout
+
+
+def test_only_the_work_the_evaluated_methods_need_is_done(tmp_path, monkeypatch):
+    """methods=(plunge, BC, IQL): no general policy, no fine-tuning, no fixed-action search, and
+    only those cells are evaluated."""
+    import excavrl.pipeline.evaluate as ev
+    import excavrl.pipeline.fixed_action as fa
+    from excavrl.pipeline import policies, reproduce
+
+    cfg = dataclasses.replace(preset("tiny"), training_terrains=("sand", "wood_blocks"),
+                              held_out_terrains=("red_mulch",), methods=("vertical_downward", "bc", "iql"),
+                              ablations=())
+    jobs, cells = [], {}
+    monkeypatch.setattr(reproduce, "run_tasks", lambda fn, tasks, *a, **k: jobs.append(list(tasks)) or [])
+    monkeypatch.setattr(fa, "search", lambda *a, **k: pytest.fail("the fixed-action search ran"))
+    monkeypatch.setattr(ev, "evaluate_cells", lambda runs, *a, **k: cells.update(runs) or {})
+    monkeypatch.setattr(reproduce.Pipeline, "z_demo", lambda self, terrain: [0.0])
+    monkeypatch.setattr(policies, "checkpoint_spec", lambda path, z: {"kind": "checkpoint", "path": str(path)})
+    pipe = Pipeline(cfg, tmp_path, workers=1, log=lambda m: None)
+    pipe.hashes.update(encoders="e", data="d")
+    pipe._seeds = {}
+    pipe.policies(), pipe.ablations(), pipe.finetune(), pipe.fixed_action(), pipe.evaluate()
+    trained = sorted((Path(j.dest).relative_to(tmp_path).parts[1:3]) for j in jobs[0])
+    assert trained == [("bc", "sand"), ("bc", "wood_blocks"), ("iql", "sand"), ("iql", "wood_blocks")]
+    assert len(jobs) == 1, "fine-tuning ran jobs"
+    assert sorted(cells) == sorted([(t, m, s) for t in ("sand", "wood_blocks") for m, s in
+                                    (("vertical_downward", None), ("bc", 0), ("iql", 0))]
+                                   + [("red_mulch", "vertical_downward", None)])
 
 
 def test_tiny_pipeline_end_to_end_resumes_after_an_interruption(tmp_path):

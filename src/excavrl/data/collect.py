@@ -133,6 +133,48 @@ def remove_stale(requests: list[CollectionRequest], data_dir=None) -> list[str]:
     return removed
 
 
+def copy_recorded(requests: list[CollectionRequest], source_dir, data_dir=None) -> dict:
+    """Copy from the data folder `source_dir` the staged episodes of the requests' seeds that
+    `data_dir` lacks and that this excavrl would record itself: the same terrain, source and
+    seed, the current physics and demonstrator version. Episodes are determined by those, so
+    a copy is the episode a collect would simulate (the shipped datasets save hours).
+
+    `source_dir` is only read. A missing folder copies nothing. Returns {"copied": n,
+    "not_copied": n, "why": the first reason an episode there was not usable, or None}.
+    """
+    import os
+
+    from .episodes import EpisodeError, load_npz
+
+    src, dd = as_data_dir(source_dir), as_data_dir(data_dir)
+    copied, refused, why = 0, 0, None
+    for req in requests:
+        want = {"physics_key": physics_key(req.terrain),
+                "demonstrator_version": make_source_policy(req.source).version}
+        for seed in req.seeds():
+            path, dest = src.episode_path(req.terrain, req.source, seed), dd.episode_path(req.terrain, req.source, seed)
+            if dest.exists() or not path.is_file():
+                continue
+            try:
+                ep = load_npz(path)
+                got = {"physics_key": str(ep.meta.get("physics_key")),
+                       "demonstrator_version": ep.meta.get("demonstrator_version", 1)}
+                if (ep.terrain, ep.source, ep.seed) != (req.terrain, req.source, seed):
+                    raise EpisodeError(f"it holds {ep.terrain}/{ep.source} seed {ep.seed}")
+                if got != want:
+                    raise EpisodeError(f"recorded with {got}, this excavrl records {want}")
+            except EpisodeError as exc:
+                refused += 1
+                why = why or f"{path}: {exc}"
+                continue
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            tmp = dest.with_name(dest.name + ".copy.tmp")
+            shutil.copyfile(path, tmp)
+            os.replace(tmp, dest)  # atomic: a kill leaves the episode or nothing
+            copied += 1
+    return {"copied": copied, "not_copied": refused, "why": why}
+
+
 def collect(requests: list[CollectionRequest], data_dir=None, workers: int | None = None) -> dict:
     """Collect what is missing for every request, then sync the Minari datasets.
 

@@ -22,6 +22,7 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..report.tables import METHODS
 from ..terrains import TerrainSpec, get_terrain, register
 from ..terrains.catalog import HELD_OUT_TERRAINS, TRAINING_TERRAINS
 
@@ -59,11 +60,19 @@ class ReproduceConfig:
     fixed_action_episodes: int = 1
     # Policies retrained with one thing taken away (learning.ablations), evaluated beside the full ones.
     ablations: tuple[str, ...] = ()
+    # The methods evaluated (METHODS). The stages compute only what these need (no fine-tuning
+    # without a fine-tuned method, no search without "fixed_action"); a claim whose methods are
+    # left out is "not measured".
+    methods: tuple[str, ...] = METHODS
+    # A data folder (docs/data.md's layout) whose staged episodes the data stage copies in
+    # before simulating: those of this config's seeds recorded with the current physics and
+    # demonstrators (a relative path in a config file is relative to that file's folder).
+    demonstrations_from: str = ""
 
     def __post_init__(self) -> None:
         from ..learning.ablations import get_ablation  # (torch is imported only by a config that trains)
 
-        for name in ("training_terrains", "held_out_terrains", "train_seeds", "ablations"):
+        for name in ("training_terrains", "held_out_terrains", "train_seeds", "ablations", "methods"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
         for name in self.ablations:
             get_ablation(name)  # unknown names fail here, naming the valid ones
@@ -71,6 +80,11 @@ class ReproduceConfig:
             get_terrain(t)  # unknown ids fail here, naming the valid ones
         if not self.training_terrains:
             raise ValueError("ReproduceConfig.training_terrains is empty: name at least one terrain.")
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad or not self.methods:
+            raise ValueError(f"ReproduceConfig.methods={list(self.methods)}: "
+                             + (f"unknown method(s) {', '.join(map(repr, bad))}" if bad else "empty")
+                             + f"; valid: {', '.join(METHODS)}.")
         if set(self.training_terrains) & set(self.held_out_terrains):
             raise ValueError("ReproduceConfig: a terrain cannot be both a training and a held-out terrain.")
         for name in ("scripted_episodes", "demo_k", "eval_trials", "finetune_rounds", "torch_threads",
@@ -179,6 +193,8 @@ def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()):
     if bad:
         raise ValueError(f"{path}: unknown key(s) {', '.join(bad)}; valid keys: {', '.join(known)}, "
                          "and [terrains.<id>] tables.")
+    if isinstance(data.get("demonstrations_from"), str) and data["demonstrations_from"]:
+        data["demonstrations_from"] = str((path.parent / data["demonstrations_from"]).resolve())
     try:
         return ReproduceConfig(**data)
     except TypeError as exc:  # a required key missing

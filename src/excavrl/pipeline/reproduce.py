@@ -36,6 +36,7 @@ import numpy as np
 from ..data.episodes import DEMO_SOURCES
 from ..envs import PenetrationConfig
 from ..learning.ablations import get_ablation
+from ..report.tables import METHODS
 from ..runtime.executor import current_executor, record_tasks
 from ..runtime.files import move_aside, read_json_record, short_hash, write_json_atomic
 from ..runtime.parallel import default_workers, run_tasks
@@ -46,8 +47,6 @@ from .jobs import FinetuneJob, TrainJob, episodes_of, filmstrip_job, run_finetun
 # The evaluation starts this many trials of every cell before the rest of any cell, so a
 # run summarized while it evaluates (`summarize_evaluation`) has every cell measured.
 FIRST_TRIALS = 3
-METHODS = ("vertical_downward", "fixed_action", "demos_scripted", "demos_teleop", "bc", "iql", "iql_finetuned",
-           "general", "general_finetuned")
 
 
 def _hash(payload) -> str:
@@ -71,6 +70,16 @@ class Pipeline:
     def __post_init__(self) -> None:
         # Absolute: the jobs name their folders by path, and a Ray worker's working directory is not ours.
         self.out = Path(self.out).resolve()
+
+    # --------------------------------------------------------------- what the methods need
+    def wants(self, *methods: str) -> bool:
+        """Whether the config evaluates any of `methods` (what decides which work a stage does)."""
+        return any(m in self.cfg.methods for m in methods)
+
+    def policy_kinds(self) -> tuple[str, ...]:
+        """The offline policies to train: those the evaluated methods use (fine-tuned ones start from them)."""
+        users = {"general": ("general", "general_finetuned"), "iql": ("iql", "iql_finetuned"), "bc": ("bc",)}
+        return tuple(kind for kind, methods in users.items() if self.wants(*methods))
 
     # --------------------------------------------------------------- stage bookkeeping
     def _stage(self, name: str, key: dict, fn, folder_key: dict | None = None, intact: tuple[str, ...] = ()) -> dict:
@@ -145,7 +154,7 @@ class Pipeline:
 
     # --------------------------------------------------------------- stages
     def data(self) -> dict:
-        from ..data.collect import CollectionRequest, collect, remove_stale
+        from ..data.collect import CollectionRequest, collect, copy_recorded, remove_stale
 
         c = self.cfg
         reqs = [CollectionRequest(t, "scripted", c.scripted_episodes, c.data_seed) for t in c.training_terrains]
@@ -168,7 +177,16 @@ class Pipeline:
             removed = remove_stale(reqs, folder)
             if removed:
                 self.log(f"stage data: re-collecting {', '.join(removed)} (other demonstrator or physics)")
-            return {"collect": _jsonable(collect(reqs, folder, self.workers)), "re_collected": removed}
+            copied = copy_recorded(reqs, c.demonstrations_from, folder) if c.demonstrations_from else None
+            if copied is not None and not Path(c.demonstrations_from).is_dir():
+                self.log(f"stage data: {c.demonstrations_from} (demonstrations_from) is not a folder here; "
+                         "simulating every episode")
+            elif copied is not None:
+                self.log(f"stage data: {copied['copied']} episodes copied from {c.demonstrations_from}"
+                         + (f" ({copied['not_copied']} there not usable: {copied['why']})" if copied["not_copied"]
+                            else ""))
+            return {"collect": _jsonable(collect(reqs, folder, self.workers)), "re_collected": removed,
+                    "copied": copied}
 
         return self._stage("data", key, run, folder_key={"data_seed": c.data_seed})
 
@@ -251,18 +269,20 @@ class Pipeline:
 
     def policies(self) -> dict:
         c = self.cfg
+        kinds = self.policy_kinds()
         key = {"encoders": self.hashes["encoders"], **self.train_settings(), "seeds": c.train_seeds,
-               "terrains": c.training_terrains, "torch_threads": c.torch_threads}
+               "terrains": c.training_terrains, "torch_threads": c.torch_threads, "kinds": kinds}
 
         def run(folder: Path) -> dict:
             jobs = []  # IQL first: the longest jobs start first, so the pool's tail is short
             for seed in c.train_seeds:
-                jobs.append(("general", None, seed))
-                jobs += [("iql", t, seed) for t in c.training_terrains]
-            jobs += [("bc", t, seed) for seed in c.train_seeds for t in c.training_terrains]
+                jobs += [("general", None, seed)] if "general" in kinds else []
+                jobs += [("iql", t, seed) for t in c.training_terrains if "iql" in kinds]
+            jobs += [("bc", t, seed) for seed in c.train_seeds for t in c.training_terrains if "bc" in kinds]
             tasks = [self.train_task(kind, t, seed) for kind, t, seed in jobs]
-            run_tasks(run_train_job, tasks, self.job_workers(), "policies (BC, IQL, general IQL)",
-                      on_result=lambda m: self.log(f"  {m}"), start_method="forkserver", cpus=c.torch_threads)
+            if tasks:
+                run_tasks(run_train_job, tasks, self.job_workers(), "policies (BC, IQL, general IQL)",
+                          on_result=lambda m: self.log(f"  {m}"), start_method="forkserver", cpus=c.torch_threads)
             return {}
 
         return self._stage("policies", key, run)
@@ -270,18 +290,19 @@ class Pipeline:
     def finetune(self) -> dict:
         c = self.cfg
         # The held-out terrains' demos too (policies depend on the training data only).
+        general, iql = self.wants("general_finetuned"), self.wants("iql_finetuned")
         key = {"policies": self.hashes["policies"], "data": self.hashes["data"], "rounds": c.finetune_rounds,
-               "torch_threads": c.torch_threads}
+               "torch_threads": c.torch_threads, "kinds": [general, iql]}
 
         def run(folder: Path) -> dict:
             jobs = []  # held-out terrains first: their episodes are the slowest to simulate
             for seed in c.train_seeds:
-                jobs += [("general", t, seed) for t in c.held_out_terrains]
-                jobs += [("general", t, seed) for t in c.training_terrains]
-                jobs += [("iql", t, seed) for t in c.training_terrains]
+                jobs += [("general", t, seed) for t in c.held_out_terrains + c.training_terrains if general]
+                jobs += [("iql", t, seed) for t in c.training_terrains if iql]
             tasks = [self.finetune_task(kind, terrain, seed) for kind, terrain, seed in jobs]
-            run_tasks(run_finetune_job, tasks, self.job_workers(), "fine-tuning (online IQL)",
-                      on_result=lambda m: self.log(f"  {m}"), start_method="forkserver", cpus=c.torch_threads)
+            if tasks:
+                run_tasks(run_finetune_job, tasks, self.job_workers(), "fine-tuning (online IQL)",
+                          on_result=lambda m: self.log(f"  {m}"), start_method="forkserver", cpus=c.torch_threads)
             return {}
 
         return self._stage("finetune", key, run)
@@ -291,10 +312,13 @@ class Pipeline:
         from .fixed_action import search
 
         c = self.cfg
+        wanted = self.wants("fixed_action")
         key = {"terrains": list(c.training_terrains), "levels": c.fixed_action_levels,
-               "episodes": c.fixed_action_episodes, "sim": _sim_key(c.training_terrains)}
+               "episodes": c.fixed_action_episodes, "sim": _sim_key(c.training_terrains), "wanted": wanted}
 
         def run(folder: Path) -> dict:
+            if not wanted:
+                return {"search": {}}
             return {"search": search(list(c.training_terrains), c.fixed_action_levels, c.fixed_action_episodes,
                                      self.workers, folder / "episodes.jsonl")}
 
@@ -335,28 +359,32 @@ class Pipeline:
 
         c = self.cfg
         key = {"finetune": self.hashes["finetune"], "fixed_action": self.hashes["fixed_action"],
-               "ablations": self.hashes["ablations"], "trials": c.eval_trials}
+               "ablations": self.hashes["ablations"], "trials": c.eval_trials, "methods": c.methods}
         best = self.records["fixed_action"]["outputs"]["search"]
 
         def run(folder: Path) -> dict:
             runs: dict = {}  # (terrain, method, train seed) -> (terrain, policy spec, train seed)
             for terrain in c.training_terrains + c.held_out_terrains:
                 z = self.z_demo(terrain)
-                runs[(terrain, "vertical_downward", None)] = (terrain, {"kind": "baseline",
-                                                                        "name": "vertical_downward"}, None)
+                if self.wants("vertical_downward"):
+                    runs[(terrain, "vertical_downward", None)] = (terrain, {"kind": "baseline",
+                                                                            "name": "vertical_downward"}, None)
                 # The demonstrators run on the evaluation seeds too, so every comparison with
                 # them is paired: on a particle terrain the bed and contact point move a
                 # demonstrator's mean return by more than the methods differ (docs/data.md).
                 if terrain in c.training_terrains:
-                    runs[(terrain, "fixed_action", None)] = (terrain, {"kind": "fixed",
-                                                                       "action": best[terrain]["best"]["action"]}, None)
+                    if self.wants("fixed_action"):
+                        runs[(terrain, "fixed_action", None)] = (terrain, {"kind": "fixed",
+                                                                           "action": best[terrain]["best"]["action"]},
+                                                                 None)
                     for source in DEMO_SOURCES if c.teleop_episodes else ("scripted",):
-                        runs[(terrain, f"demos_{source}", None)] = (terrain, {"kind": "demonstrator",
-                                                                              "name": source}, None)
+                        if self.wants(f"demos_{source}"):
+                            runs[(terrain, f"demos_{source}", None)] = (terrain, {"kind": "demonstrator",
+                                                                                  "name": source}, None)
                 methods = [("general", None), ("general_finetuned", terrain)]
                 if terrain in c.training_terrains:
                     methods = [("bc", terrain), ("iql", terrain), ("iql_finetuned", terrain)] + methods
-                for method, dir_terrain in methods:
+                for method, dir_terrain in (m for m in methods if self.wants(m[0])):
                     for s in c.train_seeds:
                         runs[(terrain, method, s)] = (terrain, checkpoint_spec(self.policy_dir(method, dir_terrain, s),
                                                                                z), s)
@@ -383,7 +411,7 @@ class Pipeline:
         from .evaluate import eval_seeds
 
         c = self.cfg
-        key = {"finetune": self.hashes["finetune"], "enabled": c.filmstrips}
+        key = {"finetune": self.hashes["finetune"], "enabled": c.filmstrips, "methods": c.methods}
 
         def run(folder: Path) -> dict:
             strips: dict = {}
@@ -392,12 +420,16 @@ class Pipeline:
             seed = eval_seeds(1)[0]
             tasks = []
             for terrain in c.training_terrains + c.held_out_terrains:
-                learned = ("iql", terrain) if terrain in c.training_terrains else ("general_finetuned", terrain)
-                spec = {"kind": "checkpoint", "path": str(self.policy_dir(*learned, c.train_seeds[0])),
-                        "z_demo": self.z_demo(terrain)}
-                tasks += [(terrain, "vertical_downward", {"kind": "baseline", "name": "vertical_downward"},
-                           str(folder / f"{terrain}_vertical_downward.png"), seed),
-                          (terrain, learned[0], spec, str(folder / f"{terrain}_{learned[0]}.png"), seed)]
+                tasks.append((terrain, "vertical_downward", {"kind": "baseline", "name": "vertical_downward"},
+                              str(folder / f"{terrain}_vertical_downward.png"), seed))
+                # The row's learned policy: the first of these the config evaluates on that terrain.
+                own = ("iql", "iql_finetuned") if terrain in c.training_terrains else ()
+                learned = next((m for m in (*own, "general_finetuned", "general") if self.wants(m)), None)
+                if learned is None:
+                    continue
+                path = self.policy_dir(learned, None if learned == "general" else terrain, c.train_seeds[0])
+                spec = {"kind": "checkpoint", "path": str(path), "z_demo": self.z_demo(terrain)}
+                tasks.append((terrain, learned, spec, str(folder / f"{terrain}_{learned}.png"), seed))
             # One episode per worker at a time: rendering every frame is the slow part.
             done = run_tasks(filmstrip_job, tasks, self.workers, "filmstrips", start_method="forkserver")
             errors = [err for _, _, err in done if err]
@@ -424,7 +456,7 @@ class Pipeline:
         results = {
             "preset": c.preset, "config": c.to_dict(), "versions": versions(),
             "terrains": {"training": list(c.training_terrains), "held_out": list(c.held_out_terrains)},
-            "methods": [*METHODS, *c.ablations],
+            "methods": [*c.methods, *c.ablations],
             "cells": {t: {m: {"n": len(tr), "trials": tr} for m, tr in row.items()} for t, row in cells.items()},
             "training_curves": curves,
             "z_demo": {"points": z_points, "terrains": z_terrains, "probe_accuracy": probe,

@@ -68,7 +68,7 @@ from .stats import (
     pooled_trials,
     wilson_ci,
 )
-from .tables import table2, table3, table4, write_table
+from .tables import METHOD_LABELS, METHODS, table2, table3, table4, write_table
 
 RESULTS_FILE = "results.json"
 FIGURES_DIR = "figures"
@@ -589,6 +589,17 @@ def beds_summary(results: dict) -> str:
             f"from the {n.get('training', '?')} {beds['demonstrations']} beds).")
 
 
+def methods_summary(results: dict) -> str:
+    """Which methods the run evaluated, when its config left some out (their claims: not measured)."""
+    ran = set(results["methods"])
+    left_out = [m for m in METHODS if m not in ran]
+    if not left_out:
+        return ""
+    return (f"Methods: this run evaluated {', '.join(METHOD_LABELS.get(m, m) for m in METHODS if m in ran)} "
+            f"only (the config's `methods`); it left out {', '.join(METHOD_LABELS.get(m, m) for m in left_out)}, "
+            "so the claims that need them are not measured.")
+
+
 def code_summary(results: dict) -> str:
     """Every distinct code version behind the report's numbers, with the stages each computed."""
     stages = results.get("stage_code")
@@ -623,10 +634,11 @@ def _md_escape(s: str) -> str:
 def render_markdown(results: dict, tables: list, claims: list[dict], figures: dict[str, Path],
                     skipped: dict) -> str:
     v = results["versions"]
+    methods = [methods_summary(results), ""] if methods_summary(results) else []
     out = [f"# excavrl reproduction report: preset `{results['preset']}`", "",
            f"Git commit `{v.get('git_commit')}`; terrains: training {', '.join(results['terrains']['training'])}; "
            f"held out {', '.join(results['terrains']['held_out']) or 'none'}. How each number is computed: "
-           "docs/report.md.", "", beds_summary(results), "", code_summary(results), "",
+           "docs/report.md.", "", beds_summary(results), "", *methods, code_summary(results), "",
            "## The paper's claims", "", _claim_counts(claims), "",
            "| # | Claim | Paper | This run | Verdict | Rests on |", "|---|---|---|---|---|---|"]
     out += [f"| {c['id']} | {_md_escape(c['claim'])} | {_md_escape(c['paper'])} | {_md_escape(c['measured'])} | "
@@ -671,7 +683,9 @@ def render_html(results: dict, tables: list, claims: list[dict], figures: dict[s
            f"<p>Git commit <code>{e(str(v.get('git_commit')))}</code>; training terrains "
            f"{e(', '.join(results['terrains']['training']))}; held out "
            f"{e(', '.join(results['terrains']['held_out']) or 'none')}.</p>",
-           f"<p>{e(beds_summary(results))}</p>", f"<p>{e(code_summary(results).replace('**', ''))}</p>",
+           f"<p>{e(beds_summary(results))}</p>",
+           *([f"<p>{e(methods_summary(results))}</p>"] if methods_summary(results) else []),
+           f"<p>{e(code_summary(results).replace('**', ''))}</p>",
            "<h2>The paper's claims</h2>", f"<p>{e(_claim_counts(claims))}</p>",
            "<table><thead><tr><th>#</th><th>Claim</th><th>Paper</th><th>This run</th><th>Verdict</th>"
            "<th>Rests on</th></tr></thead><tbody>"]

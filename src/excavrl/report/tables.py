@@ -32,6 +32,9 @@ from pathlib import Path
 
 from ..runtime.files import write_atomic
 
+# Every method a reproduction can evaluate, in the tables' column order.
+METHODS = ("vertical_downward", "fixed_action", "demos_scripted", "demos_teleop", "bc", "iql", "iql_finetuned",
+           "general", "general_finetuned")
 TABLE2_METHODS = ("vertical_downward", "fixed_action", "demos_scripted", "demos_teleop", "bc", "iql",
                   "iql_finetuned")
 TABLE3_METHODS = ("vertical_downward", "fixed_action", "demos_scripted", "demos_teleop", "general",
