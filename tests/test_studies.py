@@ -14,6 +14,7 @@ EXPECT = {
     "operator_variants": (["--workers", "1"], "cells", {"terrain", "variant", "difference_to_scripted",
                                                        "difference_ci95"}),
     "finetune_actor_lr": ([], "policies", {"policy", "actor_lr", "return_mean", "success_rate"}),
+    "zdemo_target": ([], "cells", {"variant", "single_demo_probe", "raw_statistics_probe", "products_probe"}),
 }
 
 

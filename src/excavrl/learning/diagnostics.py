@@ -183,8 +183,8 @@ def plot_z_demo(z_single: np.ndarray, t_single: np.ndarray, z_prod: np.ndarray, 
         if sel2.any():
             ax.scatter(p2[sel2, 0], p2[sel2, 1], s=70, marker="*", color=colours(i % 10), edgecolors="k",
                        linewidths=0.6)
-    ax.set_xlabel(f"PC1 ({100 * ratio[0]:.0f} % of variance)")
-    ax.set_ylabel(f"PC2 ({100 * ratio[1]:.0f} % of variance)")
+    ax.set_xlabel(f"PC1 ({100 * ratio[0]:.1f} % of variance)")
+    ax.set_ylabel(f"PC2 ({100 * ratio[1]:.1f} % of variance)")
     ax.set_title(f"z_demo posterior means: dots one demo, stars products of K={k}", fontsize=9)
     ax.legend(fontsize=7, loc="best")
     fig.tight_layout()

@@ -1,0 +1,157 @@
+"""Does z_demo identify terrains better when its decoder predicts the scaled change of the context?
+
+    python studies/zdemo_target.py --scale full --data-dir D --out studies/zdemo_target
+
+The demo VAE (`excavrl.learning.encoders.DemoVAE`) decodes every transition of another
+demo of the same terrain from z_demo. Its target is the next normalised context c_t+1,
+and its error is summed over the 9 channels. Most of c_t+1 is c_t (positions move little
+in 0.1 s), and the one-step change of the force channels is about 15 times that of the
+slow channels (per-channel std of c_t+1 - c_t), so the error is mostly force noise that no
+latent can predict. A latent then earns little for its KL, and the terrains that differ in
+how the bucket moves under an action stay together. The variant `scaled_delta` decodes
+(c_t+1 - c_t) / s instead, s the per-channel std of that change over the training demos:
+every channel counts alike.
+
+Both variants train the demo VAE alone, with EncoderConfig's values (LSTM 128, z 5, KL
+0.1 after a 500-step warm-up, Adam 1e-3, 32 context sets of K ~ U{1..10}), on the same
+demos, batches and seed, and are scored by the diagnostics the encoders stage writes
+(`excavrl.learning.diagnostics`): the held-out linear probe on single-demo z_demo, the
+same probe on the demos' raw per-channel statistics, and the probe on products of K = 10.
+The bar was set before any run (issue "evidence a reviewer accepts", item 3): the
+single-demo probe at least 0.1 above the raw statistics, and products of 10 at 0.95 or more.
+
+full: the scripted demos of every training terrain in `--data-dir`'s staging (100 each
+at the paper's scale), 2000 steps. tiny: sand and wood blocks, 3 demos each simulated
+here, 5 steps. Writes OUT/zdemo_target.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from excavrl.data.collect import CollectionRequest, collect
+from excavrl.data.episodes import OBS_NAMES
+from excavrl.data.store import staged_episodes
+from excavrl.learning import EncoderConfig
+from excavrl.learning.diagnostics import linear_probe, product_probe
+from excavrl.learning.encoders import (
+    DemoPool,
+    DemoVAE,
+    PaddedEpisodes,
+    demo_vae_loss,
+    gaussian_kl,
+    product_of_gaussians,
+)
+from excavrl.learning.normalization import Normalizer
+from excavrl.runtime.files import write_json_atomic
+from excavrl.terrains import TRAINING_TERRAINS
+
+VARIANTS = ("next", "scaled_delta")
+SCALES = {"tiny": (("sand", "wood_blocks"), 3, 5), "full": (TRAINING_TERRAINS, None, 2000)}  # terrains, demos, steps
+
+
+def delta_scale(demos: PaddedEpisodes) -> torch.Tensor:
+    """Per-channel std of the one-step change c_t+1 - c_t over every real transition of the demos."""
+    d = demos.contexts[:, 1:] - demos.contexts[:, :-1]
+    m = demos.step_mask().bool()
+    return d[m].std(0).clamp(min=1e-6)
+
+
+def scaled_delta_loss(vae: DemoVAE, demos: PaddedEpisodes, sets, kl_weight: float, scale: torch.Tensor,
+                      generator: torch.Generator) -> torch.Tensor:
+    """demo_vae_loss with the decoder's output read as (c_t+1 - c_t) / scale."""
+    used = torch.unique(sets.members[sets.mask > 0])
+    where = torch.zeros(len(demos.lengths), dtype=torch.long)
+    where[used] = torch.arange(len(used))
+    encoded = demos.select(used)
+    mu_d, logvar_d = vae.posterior(encoded.contexts, encoded.lengths)
+    mu, logvar = product_of_gaussians(mu_d[where[sets.members]], logvar_d[where[sets.members]], sets.mask)
+    z = mu + torch.randn(mu.shape, generator=generator) * torch.exp(0.5 * logvar)
+    target = demos.select(sets.targets)
+    steps = target.actions.shape[1]
+    pred = vae.decode(z.unsqueeze(1).expand(-1, steps, -1), target.contexts[:, :-1], target.actions)
+    want = (target.contexts[:, 1:] - target.contexts[:, :-1]) / scale
+    err = (pred - want).square().sum(-1) * target.step_mask()
+    return err.sum(1).mean() + kl_weight * gaussian_kl(mu, logvar).mean()
+
+
+def train_and_score(variant: str, episodes: list, steps: int, seed: int = 0) -> dict:
+    cfg = EncoderConfig(steps=steps, seed=seed)
+    norm = Normalizer.fit(np.concatenate([ep.observations for ep in episodes]), OBS_NAMES)
+    pool = DemoPool(episodes, cfg.demo_sources)
+    demos = PaddedEpisodes.build(pool.episodes, norm)
+    scale = delta_scale(demos)
+    vae = DemoVAE(cfg, torch.Generator().manual_seed(seed))
+    opt = torch.optim.Adam(vae.parameters(), lr=cfg.lr)
+    rng, gen = np.random.default_rng(seed), torch.Generator().manual_seed(seed)
+    t0 = time.process_time()
+    for step in range(steps):
+        sets = pool.sample_sets(cfg.batch_size, cfg.max_demos, rng)
+        if variant == "next":
+            loss, _ = demo_vae_loss(vae, demos, sets, cfg.kl_weight_at(step), gen)
+        else:
+            loss = scaled_delta_loss(vae, demos, sets, cfg.kl_weight_at(step), scale, gen)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(vae.parameters(), cfg.grad_clip)
+        opt.step()
+    with torch.no_grad():
+        mu, logvar = vae.posterior(demos.contexts, demos.lengths)
+    labels = np.array([ep.terrain for ep in pool.episodes])
+    stats = np.stack([np.concatenate([c.mean(0), c.std(0)]) for c in
+                      (norm.normalize(ep.observations) for ep in pool.episodes)])
+    single = linear_probe(mu.numpy(), labels, seed=seed)
+    raw = linear_probe(stats, labels, seed=seed)
+    products = product_probe(mu, logvar, labels, cfg.max_demos, seed=seed)
+    acc = (single or {}).get("test_accuracy")
+    raw_acc = (raw or {}).get("test_accuracy")
+    prod_acc = (products or {}).get("test_accuracy")
+    return {"variant": variant, "steps": steps, "cpu_s": time.process_time() - t0,
+            "single_demo_probe": acc, "raw_statistics_probe": raw_acc, "products_probe": prod_acc,
+            "products_k": cfg.max_demos, "delta_scale": [float(s) for s in scale],
+            "meets_bar": None if None in (acc, raw_acc, prod_acc) else bool(acc >= raw_acc + 0.1 and prod_acc >= 0.95),
+            "final_kl_per_demo": float(gaussian_kl(mu, logvar).mean())}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scale", choices=sorted(SCALES), default="tiny")
+    ap.add_argument("--data-dir", help="a data folder whose staging holds the demos (full; tiny simulates its own)")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {', '.join(VARIANTS)}")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (the result depends on it slightly)")
+    ap.add_argument("--out", default=str(Path(__file__).with_suffix("")))
+    args = ap.parse_args()
+    variants = args.variants.split(",")
+    if bad := [v for v in variants if v not in VARIANTS]:
+        ap.error(f"--variants: unknown {', '.join(bad)}; valid: {', '.join(VARIANTS)}")
+    torch.set_num_threads(args.threads)
+    terrains, n, steps = SCALES[args.scale]
+    with tempfile.TemporaryDirectory() as tmp:
+        data = args.data_dir
+        if args.scale == "tiny":
+            data = tmp
+            collect([CollectionRequest(t, "scripted", n) for t in terrains], data, workers=1)
+        elif data is None:
+            ap.error("--scale full needs --data-dir")
+        episodes = [ep for t in terrains for ep in staged_episodes(data, t, "scripted")]
+        if not episodes:
+            ap.error(f"{data}: no staged scripted demos of {', '.join(terrains)}")
+        cells = []
+        for v in variants:
+            cells.append(train_and_score(v, episodes, steps))
+            print(cells[-1], flush=True)
+    out = Path(args.out)
+    write_json_atomic(out / "zdemo_target.json", {"scale": args.scale, "data_dir": str(args.data_dir),
+                                                  "terrains": list(terrains), "n_demos": len(episodes),
+                                                  "cells": cells})
+    print(f"wrote {out / 'zdemo_target.json'}")
+
+
+if __name__ == "__main__":
+    main()
