@@ -125,6 +125,24 @@ def test_render_gives_a_picture_of_bucket_and_terrain():
     assert img.shape == (120, 160, 3) and img.std() > 5
 
 
+@pytest.mark.parametrize("terrain", ["sand", "wood_blocks"])
+def test_a_filmstrip_rendered_from_recorded_states_shows_the_rendered_frames(terrain, tmp_path):
+    """The filmstrip renders only the frames it shows, from states recorded during the episode:
+    the same episode, and the pictures of rendering every step but for the one 2 ms physics step
+    a live frame's kinematics lag behind (a few edge pixels)."""
+    import imageio.v3 as iio
+
+    from excavrl.policies.render import render_episode
+
+    live = render_episode(terrain, "scripted", str(tmp_path / "frames"), seed=1, size=(60, 80), max_steps=4)
+    strip = render_episode(terrain, "scripted", str(tmp_path / "strip.png"), seed=1, size=(60, 80), max_steps=4,
+                           n_strip=5)
+    assert strip["episode_return"] == live["episode_return"] and strip["frames"] == live["frames"] == 5
+    frames = np.concatenate([iio.imread(p) for p in sorted((tmp_path / "frames").glob("frame_*.png"))], axis=1)
+    diff = np.abs(iio.imread(tmp_path / "strip.png").astype(int) - frames)
+    assert diff.mean() < 0.5 and (diff.max(-1) > 0).mean() < 0.02, (diff.mean(), (diff.max(-1) > 0).mean())
+
+
 def test_the_same_actions_give_different_outcomes_on_different_beds():
     env = PenetrationEnv(terrain="wood_blocks")
     results = []

@@ -9,8 +9,50 @@ import numpy as np
 
 def filmstrip(frames: list[np.ndarray], n: int = 6) -> np.ndarray:
     """n evenly spaced frames side by side in one image."""
-    idx = np.linspace(0, len(frames) - 1, min(n, len(frames))).round().astype(int)
-    return np.concatenate([frames[i] for i in idx], axis=1)
+    return np.concatenate([frames[i] for i in strip_indices(len(frames), n)], axis=1)
+
+
+def strip_indices(n_frames: int, n: int = 6) -> np.ndarray:
+    """The frames a filmstrip of `n` shows out of `n_frames`: evenly spaced, first and last included."""
+    return np.linspace(0, n_frames - 1, min(n, n_frames)).round().astype(int)
+
+
+def filmstrip_from_states(env, states: list[np.ndarray], n: int = 6) -> np.ndarray:
+    """The filmstrip of an episode from its recorded simulation states (`StateRecorder`):
+    only the frames it shows are rendered (rendering, not simulating, is most of a
+    filmstrip's cost on a software OpenGL). Each frame shows its state's own kinematics;
+    a frame rendered live after a step shows the kinematics mj_step computed before it
+    integrated, one 2 ms physics step earlier."""
+    import mujoco
+
+    scene = env.unwrapped.scene
+    frames = []
+    for i in strip_indices(len(states), n):
+        mujoco.mj_setState(scene.model, scene.data, states[i], mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        mujoco.mj_kinematics(scene.model, scene.data)
+        mujoco.mj_comPos(scene.model, scene.data)
+        mujoco.mj_camlight(scene.model, scene.data)
+        frames.append(env.unwrapped.render())
+    return np.concatenate(frames, axis=1)
+
+
+class StateRecorder:
+    """Stands in for an env's render() during a rollout: records the simulation state instead of pixels."""
+
+    def __init__(self, env):
+        self.env = env
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def render(self) -> np.ndarray:
+        import mujoco
+
+        scene = self.env.unwrapped.scene
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        state = np.empty(mujoco.mj_stateSize(scene.model, spec))
+        mujoco.mj_getState(scene.model, scene.data, state, spec)
+        return state
 
 
 def render_episode(terrain: str, policy, out: str, seed: int = 0,
@@ -40,13 +82,16 @@ def render_episode(terrain: str, policy, out: str, seed: int = 0,
                    render_size=size)
     frames: list[np.ndarray] = []
     policy = make_policy(policy) if isinstance(policy, str) else policy
-    result = run_episode(env, policy, seed, frames=frames, max_steps=max_steps)
+    strip = suffix == ".png"
+    result = run_episode(StateRecorder(env) if strip else env, policy, seed, frames=frames, max_steps=max_steps)
+    if strip:
+        image = filmstrip_from_states(env, frames, n_strip)
     env.close()
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    if suffix == ".png":
+    if strip:
         from ..runtime.files import write_atomic
 
-        write_atomic(out_path, iio.imwrite("<bytes>", filmstrip(frames, n_strip), extension=".png"))
+        write_atomic(out_path, iio.imwrite("<bytes>", image, extension=".png"))
     elif suffix == ".mp4":
         iio.imwrite(out_path, np.stack(frames), fps=10)
     else:
