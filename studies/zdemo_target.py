@@ -21,21 +21,19 @@ The bar was set before any run (issue "evidence a reviewer accepts", item 3): th
 single-demo probe at least 0.1 above the raw statistics, and products of 10 at 0.95 or more.
 
 full: the scripted demos of every training terrain in `--data-dir`'s staging (100 each
-at the paper's scale), 2000 steps. tiny: sand and wood blocks, 3 demos each simulated
-here, 5 steps. Writes OUT/zdemo_target.json.
+at the paper's scale), 2000 steps. tiny: 6 synthetic demos of two synthetic terrains
+(`excavrl.learning.synthetic`), 5 steps. Writes OUT/zdemo_target.json.
 """
 
 from __future__ import annotations
 
 import argparse
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from excavrl.data.collect import CollectionRequest, collect
 from excavrl.data.episodes import OBS_NAMES
 from excavrl.data.store import staged_episodes
 from excavrl.learning import EncoderConfig
@@ -49,11 +47,12 @@ from excavrl.learning.encoders import (
     product_of_gaussians,
 )
 from excavrl.learning.normalization import Normalizer
+from excavrl.learning.synthetic import synthetic_episodes
 from excavrl.runtime.files import write_json_atomic
 from excavrl.terrains import TRAINING_TERRAINS
 
 VARIANTS = ("next", "scaled_delta")
-SCALES = {"tiny": (("sand", "wood_blocks"), 3, 5), "full": (TRAINING_TERRAINS, None, 2000)}  # terrains, demos, steps
+SCALES = {"tiny": (("soft", "hard"), 6, 5), "full": (TRAINING_TERRAINS, None, 2000)}  # terrains, demos, steps
 
 
 def delta_scale(demos: PaddedEpisodes) -> torch.Tensor:
@@ -81,8 +80,8 @@ def scaled_delta_loss(vae: DemoVAE, demos: PaddedEpisodes, sets, kl_weight: floa
     return err.sum(1).mean() + kl_weight * gaussian_kl(mu, logvar).mean()
 
 
-def train_and_score(variant: str, episodes: list, steps: int, seed: int = 0) -> dict:
-    cfg = EncoderConfig(steps=steps, seed=seed)
+def train_and_score(variant: str, episodes: list, steps: int, seed: int = 0, kl_weight: float | None = None) -> dict:
+    cfg = EncoderConfig(steps=steps, seed=seed, **({} if kl_weight is None else {"kl_weight": kl_weight}))
     norm = Normalizer.fit(np.concatenate([ep.observations for ep in episodes]), OBS_NAMES)
     pool = DemoPool(episodes, cfg.demo_sources)
     demos = PaddedEpisodes.build(pool.episodes, norm)
@@ -112,7 +111,7 @@ def train_and_score(variant: str, episodes: list, steps: int, seed: int = 0) -> 
     acc = (single or {}).get("test_accuracy")
     raw_acc = (raw or {}).get("test_accuracy")
     prod_acc = (products or {}).get("test_accuracy")
-    return {"variant": variant, "steps": steps, "cpu_s": time.process_time() - t0,
+    return {"variant": variant, "kl_weight": cfg.kl_weight, "steps": steps, "cpu_s": time.process_time() - t0,
             "single_demo_probe": acc, "raw_statistics_probe": raw_acc, "products_probe": prod_acc,
             "products_k": cfg.max_demos, "delta_scale": [float(s) for s in scale],
             "meets_bar": None if None in (acc, raw_acc, prod_acc) else bool(acc >= raw_acc + 0.1 and prod_acc >= 0.95),
@@ -124,6 +123,7 @@ def main() -> None:
     ap.add_argument("--scale", choices=sorted(SCALES), default="tiny")
     ap.add_argument("--data-dir", help="a data folder whose staging holds the demos (full; tiny simulates its own)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {', '.join(VARIANTS)}")
+    ap.add_argument("--kl-weight", type=float, help="the final KL weight (default: EncoderConfig's)")
     ap.add_argument("--threads", type=int, default=2, help="torch threads (the result depends on it slightly)")
     ap.add_argument("--out", default=str(Path(__file__).with_suffix("")))
     args = ap.parse_args()
@@ -132,25 +132,24 @@ def main() -> None:
         ap.error(f"--variants: unknown {', '.join(bad)}; valid: {', '.join(VARIANTS)}")
     torch.set_num_threads(args.threads)
     terrains, n, steps = SCALES[args.scale]
-    with tempfile.TemporaryDirectory() as tmp:
-        data = args.data_dir
-        if args.scale == "tiny":
-            data = tmp
-            collect([CollectionRequest(t, "scripted", n) for t in terrains], data, workers=1)
-        elif data is None:
-            ap.error("--scale full needs --data-dir")
-        episodes = [ep for t in terrains for ep in staged_episodes(data, t, "scripted")]
-        if not episodes:
-            ap.error(f"{data}: no staged scripted demos of {', '.join(terrains)}")
-        cells = []
-        for v in variants:
-            cells.append(train_and_score(v, episodes, steps))
-            print(cells[-1], flush=True)
+    if args.scale == "tiny":
+        episodes = synthetic_episodes(n, terrains)
+    elif args.data_dir is None:
+        ap.error("--scale full needs --data-dir")
+    else:
+        episodes = [ep for t in terrains for ep in staged_episodes(args.data_dir, t, "scripted")]
+    if not episodes:
+        ap.error(f"{args.data_dir}: no staged scripted demos of {', '.join(terrains)}")
+    cells = []
+    for v in variants:
+        cells.append(train_and_score(v, episodes, steps, kl_weight=args.kl_weight))
+        print(cells[-1], flush=True)
     out = Path(args.out)
-    write_json_atomic(out / "zdemo_target.json", {"scale": args.scale, "data_dir": str(args.data_dir),
+    name = "zdemo_target.json" if args.kl_weight is None else f"zdemo_target-kl{args.kl_weight:g}.json"
+    write_json_atomic(out / name, {"scale": args.scale, "data_dir": str(args.data_dir),
                                                   "terrains": list(terrains), "n_demos": len(episodes),
                                                   "cells": cells})
-    print(f"wrote {out / 'zdemo_target.json'}")
+    print(f"wrote {out / name}")
 
 
 if __name__ == "__main__":
