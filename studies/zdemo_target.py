@@ -5,9 +5,9 @@
 The demo VAE (`excavrl.learning.encoders.DemoVAE`) decodes every transition of another
 demo of the same terrain from z_demo. Its target is the next normalised context c_t+1,
 and its error is summed over the 9 channels. Most of c_t+1 is c_t (positions move little
-in 0.1 s), and the one-step change of the force channels is about 15 times that of the
-slow channels (per-channel std of c_t+1 - c_t), so the error is mostly force noise that no
-latent can predict. A latent then earns little for its KL, and the terrains that differ in
+in 0.1 s), and the one-step change of the velocity and force channels is 7-17 times that of
+the height (per-channel std of c_t+1 - c_t, normalised units), so the error is mostly their
+noise, which no latent can predict. A latent then earns little for its KL, and the terrains that differ in
 how the bucket moves under an action stay together. The variant `scaled_delta` decodes
 (c_t+1 - c_t) / s instead, s the per-channel std of that change over the training demos:
 every channel counts alike.
