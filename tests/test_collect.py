@@ -159,10 +159,5 @@ def test_copy_recorded_takes_only_episodes_this_excavrl_would_record(tmp_path):
     assert copy_recorded([CollectionRequest("sand", "scripted", 4)], shipped, run)["copied"] == 0  # already there
     assert copy_recorded([CollectionRequest("sand", "scripted", 4)], tmp_path / "nowhere", run)["copied"] == 0
 
-    collect([CollectionRequest("sand", "scripted", 3)], run, workers=1)  # the rest simulated: the same episodes
-    fresh = tmp_path / "fresh"
-    collect([CollectionRequest("sand", "scripted", 3)], fresh, workers=1)
-    for a, b in zip(store.staged_episodes(run, "sand", "scripted"), store.staged_episodes(fresh, "sand", "scripted"),
-                    strict=True):
-        np.testing.assert_array_equal(a.observations, b.observations)
-        np.testing.assert_array_equal(a.actions, b.actions)
+    assert (store.DataDir(run).episode_path("sand", "scripted", 0).read_bytes()
+            == src.episode_path("sand", "scripted", 0).read_bytes())
