@@ -10,7 +10,8 @@ the height (per-channel std of c_t+1 - c_t, normalised units), so the error is m
 noise, which no latent can predict. A latent then earns little for its KL, and the terrains that differ in
 how the bucket moves under an action stay together. The variant `scaled_delta` decodes
 (c_t+1 - c_t) / s instead, s the per-channel std of that change over the training demos:
-every channel counts alike.
+every channel counts alike. The variant `no_context` decodes the same from z_demo and a_t
+alone (zeros for c_t): the context then cannot stand in for the terrain.
 
 Both variants train the demo VAE alone, with EncoderConfig's values (LSTM 128, z 5, KL
 0.1 after a 500-step warm-up, Adam 1e-3, 32 context sets of K ~ U{1..10}), on the same
@@ -51,7 +52,7 @@ from excavrl.learning.synthetic import synthetic_episodes
 from excavrl.runtime.files import write_json_atomic
 from excavrl.terrains import TRAINING_TERRAINS
 
-VARIANTS = ("next", "scaled_delta")
+VARIANTS = ("next", "scaled_delta", "no_context")
 SCALES = {"tiny": (("soft", "hard"), 6, 5), "full": (TRAINING_TERRAINS, None, 2000)}  # terrains, demos, steps
 
 
@@ -63,8 +64,9 @@ def delta_scale(demos: PaddedEpisodes) -> torch.Tensor:
 
 
 def scaled_delta_loss(vae: DemoVAE, demos: PaddedEpisodes, sets, kl_weight: float, scale: torch.Tensor,
-                      generator: torch.Generator) -> torch.Tensor:
-    """demo_vae_loss with the decoder's output read as (c_t+1 - c_t) / scale."""
+                      generator: torch.Generator, see_context: bool = True) -> torch.Tensor:
+    """demo_vae_loss with the decoder's output read as (c_t+1 - c_t) / scale; without
+    `see_context` the decoder gets zeros for c_t (it predicts the change from z and a_t)."""
     used = torch.unique(sets.members[sets.mask > 0])
     where = torch.zeros(len(demos.lengths), dtype=torch.long)
     where[used] = torch.arange(len(used))
@@ -74,7 +76,8 @@ def scaled_delta_loss(vae: DemoVAE, demos: PaddedEpisodes, sets, kl_weight: floa
     z = mu + torch.randn(mu.shape, generator=generator) * torch.exp(0.5 * logvar)
     target = demos.select(sets.targets)
     steps = target.actions.shape[1]
-    pred = vae.decode(z.unsqueeze(1).expand(-1, steps, -1), target.contexts[:, :-1], target.actions)
+    context = target.contexts[:, :-1] if see_context else torch.zeros_like(target.contexts[:, :-1])
+    pred = vae.decode(z.unsqueeze(1).expand(-1, steps, -1), context, target.actions)
     want = (target.contexts[:, 1:] - target.contexts[:, :-1]) / scale
     err = (pred - want).square().sum(-1) * target.step_mask()
     return err.sum(1).mean() + kl_weight * gaussian_kl(mu, logvar).mean()
@@ -95,7 +98,8 @@ def train_and_score(variant: str, episodes: list, steps: int, seed: int = 0, kl_
         if variant == "next":
             loss, _ = demo_vae_loss(vae, demos, sets, cfg.kl_weight_at(step), gen)
         else:
-            loss = scaled_delta_loss(vae, demos, sets, cfg.kl_weight_at(step), scale, gen)
+            loss = scaled_delta_loss(vae, demos, sets, cfg.kl_weight_at(step), scale, gen,
+                                     see_context=variant == "scaled_delta")
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(vae.parameters(), cfg.grad_clip)
