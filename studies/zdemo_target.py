@@ -38,14 +38,14 @@ import torch
 from excavrl.data.episodes import OBS_NAMES
 from excavrl.data.store import staged_episodes
 from excavrl.learning import EncoderConfig
-from excavrl.learning.diagnostics import linear_probe, product_probe
+from excavrl.learning.diagnostics import demo_statistics, linear_probe, product_probe
 from excavrl.learning.encoders import (
     DemoPool,
     DemoVAE,
     PaddedEpisodes,
     demo_vae_loss,
     gaussian_kl,
-    product_of_gaussians,
+    sample_set_latents,
 )
 from excavrl.learning.normalization import Normalizer
 from excavrl.learning.synthetic import synthetic_episodes
@@ -67,13 +67,7 @@ def scaled_delta_loss(vae: DemoVAE, demos: PaddedEpisodes, sets, kl_weight: floa
                       generator: torch.Generator, see_context: bool = True) -> torch.Tensor:
     """demo_vae_loss with the decoder's output read as (c_t+1 - c_t) / scale; without
     `see_context` the decoder gets zeros for c_t (it predicts the change from z and a_t)."""
-    used = torch.unique(sets.members[sets.mask > 0])
-    where = torch.zeros(len(demos.lengths), dtype=torch.long)
-    where[used] = torch.arange(len(used))
-    encoded = demos.select(used)
-    mu_d, logvar_d = vae.posterior(encoded.contexts, encoded.lengths)
-    mu, logvar = product_of_gaussians(mu_d[where[sets.members]], logvar_d[where[sets.members]], sets.mask)
-    z = mu + torch.randn(mu.shape, generator=generator) * torch.exp(0.5 * logvar)
+    z, mu, logvar = sample_set_latents(vae, demos, sets, generator)
     target = demos.select(sets.targets)
     steps = target.actions.shape[1]
     context = target.contexts[:, :-1] if see_context else torch.zeros_like(target.contexts[:, :-1])
@@ -107,8 +101,7 @@ def train_and_score(variant: str, episodes: list, steps: int, seed: int = 0, kl_
     with torch.no_grad():
         mu, logvar = vae.posterior(demos.contexts, demos.lengths)
     labels = np.array([ep.terrain for ep in pool.episodes])
-    stats = np.stack([np.concatenate([c.mean(0), c.std(0)]) for c in
-                      (norm.normalize(ep.observations) for ep in pool.episodes)])
+    stats = demo_statistics(pool.episodes, norm)
     single = linear_probe(mu.numpy(), labels, seed=seed)
     raw = linear_probe(stats, labels, seed=seed)
     products = product_probe(mu, logvar, labels, cfg.max_demos, seed=seed)

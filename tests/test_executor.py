@@ -50,6 +50,13 @@ def test_results_come_back_in_task_order_or_as_they_finish_with_each_tasks_timin
     assert all(c is not None and c >= 0 for c in first["task_cpu_s"]) and first["wall_s"] > 0
 
 
+def test_no_tasks_start_no_executor(monkeypatch):
+    monkeypatch.setattr("excavrl.runtime.parallel.current_executor", lambda: pytest.fail("an executor started"))
+    with record_tasks() as maps:
+        assert run_tasks(_square, [], 2, "nothing") == []
+    assert maps == []
+
+
 def test_a_failing_task_raises_its_own_exception_naming_the_task():
     with use_executor(LocalExecutor()), pytest.raises(ValueError, match="task 2 is bad") as info:
         run_tasks(_fails_on_two, range(6), 2, "fails")

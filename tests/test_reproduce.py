@@ -167,7 +167,7 @@ def test_only_the_work_the_evaluated_methods_need_is_done(tmp_path, monkeypatch)
     pipe.policies(), pipe.ablations(), pipe.finetune(), pipe.fixed_action(), pipe.evaluate()
     trained = sorted((Path(j.dest).relative_to(tmp_path).parts[1:3]) for j in jobs[0])
     assert trained == [("bc", "sand"), ("bc", "wood_blocks"), ("iql", "sand"), ("iql", "wood_blocks")]
-    assert len(jobs) == 1, "fine-tuning ran jobs"
+    assert not any(jobs[1:]), "fine-tuning or an ablation ran jobs"
     assert sorted(cells) == sorted([(t, m, s) for t in ("sand", "wood_blocks") for m, s in
                                     (("vertical_downward", None), ("bc", 0), ("iql", 0))]
                                    + [("red_mulch", "vertical_downward", None)])

@@ -11,6 +11,7 @@ run): they never hold half an episode.
 
 from __future__ import annotations
 
+import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -85,10 +86,21 @@ def paper_requests(base_seed: int = 0) -> list[CollectionRequest]:
     return [CollectionRequest(t, s, n, base_seed) for t in TRAINING_TERRAINS for s, n in PAPER_PRESET.items()]
 
 
+def recorded_with(ep) -> dict:
+    """What recorded an episode: its physics key and demonstrator version (1: before versions were kept)."""
+    return {"physics_key": str(ep.meta.get("physics_key")),
+            "demonstrator_version": ep.meta.get("demonstrator_version", 1)}
+
+
+def records_with(req: CollectionRequest) -> dict:
+    """What this excavrl records the request's episodes with (`recorded_with`'s fields)."""
+    return {"physics_key": physics_key(req.terrain), "demonstrator_version": make_source_policy(req.source).version}
+
+
 def _check_demonstrator_version(staged: list, req: CollectionRequest, dd) -> None:
     """Refuse to add episodes of this demonstrator to episodes another version recorded."""
-    want = make_source_policy(req.source).version
-    other = sorted({ep.meta.get("demonstrator_version", 1) for ep in staged} - {want})
+    want = records_with(req)["demonstrator_version"]
+    other = sorted({recorded_with(ep)["demonstrator_version"] for ep in staged} - {want})
     if other:
         raise ValueError(
             f"{dd.root}: the staged {req.terrain}/{req.source} episodes were recorded by demonstrator "
@@ -100,8 +112,8 @@ def _check_demonstrator_version(staged: list, req: CollectionRequest, dd) -> Non
 def _check_physics(staged: list, req: CollectionRequest, dd) -> None:
     """Refuse to add episodes to ones recorded with other physics (another halt threshold,
     terrain spec or reward): one dataset, one simulator."""
-    want = physics_key(req.terrain)
-    other = sorted({str(ep.meta.get("physics_key")) for ep in staged} - {want})
+    want = records_with(req)["physics_key"]
+    other = sorted({recorded_with(ep)["physics_key"] for ep in staged} - {want})
     if other:
         raise ValueError(
             f"{dd.root}: the staged {req.terrain}/{req.source} episodes were recorded with other physics "
@@ -142,26 +154,21 @@ def copy_recorded(requests: list[CollectionRequest], source_dir, data_dir=None) 
     `source_dir` is only read. A missing folder copies nothing. Returns {"copied": n,
     "not_copied": n, "why": the first reason an episode there was not usable, or None}.
     """
-    import os
-
     from .episodes import EpisodeError, load_npz
 
     src, dd = as_data_dir(source_dir), as_data_dir(data_dir)
     copied, refused, why = 0, 0, None
     for req in requests:
-        want = {"physics_key": physics_key(req.terrain),
-                "demonstrator_version": make_source_policy(req.source).version}
+        want = records_with(req)
         for seed in req.seeds():
             path, dest = src.episode_path(req.terrain, req.source, seed), dd.episode_path(req.terrain, req.source, seed)
             if dest.exists() or not path.is_file():
                 continue
             try:
                 ep = load_npz(path)
-                got = {"physics_key": str(ep.meta.get("physics_key")),
-                       "demonstrator_version": ep.meta.get("demonstrator_version", 1)}
                 if (ep.terrain, ep.source, ep.seed) != (req.terrain, req.source, seed):
                     raise EpisodeError(f"it holds {ep.terrain}/{ep.source} seed {ep.seed}")
-                if got != want:
+                if (got := recorded_with(ep)) != want:
                     raise EpisodeError(f"recorded with {got}, this excavrl records {want}")
             except EpisodeError as exc:
                 refused += 1

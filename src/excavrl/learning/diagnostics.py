@@ -194,6 +194,12 @@ def plot_z_demo(z_single: np.ndarray, t_single: np.ndarray, z_prod: np.ndarray, 
     return path
 
 
+def demo_statistics(demos: Sequence[Episode], norm) -> np.ndarray:
+    """Each demo's plain summary (N, 18): the per-channel mean and std of its normalised
+    contexts, the raw-statistics probe's input (the bar z_demo should beat)."""
+    return np.stack([np.concatenate([c.mean(0), c.std(0)]) for c in (norm.normalize(ep.observations) for ep in demos)])
+
+
 def encoder_diagnostics(encoders: ContextEncoders, episodes: Sequence[Episode], out_dir: str | Path,
                         seed: int = 0, k: int = 10, draws: int = 5) -> dict:
     """All three diagnostics; writes z_demo_pca.png into `out_dir` and returns the numbers."""
@@ -204,8 +210,7 @@ def encoder_diagnostics(encoders: ContextEncoders, episodes: Sequence[Episode], 
     posteriors = encoders.demo_posteriors(pool.episodes) if pool.episodes else None  # encoded once, used twice
     z1, t1, zk, tk = z_demo_table(encoders, episodes, k, draws, rng, posteriors)
     png = plot_z_demo(z1, t1, zk, tk, out_dir / "z_demo_pca.png", k)
-    stats = np.stack([np.concatenate([c.mean(0), c.std(0)]) for c in
-                      (encoders.context_norm.normalize(ep.observations) for ep in pool.episodes)])
+    stats = demo_statistics(pool.episodes, encoders.context_norm)
     return {
         "reconstruction": reconstruction_errors(encoders, episodes),
         "linear_probe": linear_probe(z1, t1, seed=seed),

@@ -312,18 +312,25 @@ class DemoPool:
         return sorted(int(i) for i in rng.choice(pool, size=min(k, len(pool)), replace=False))
 
 
-def demo_vae_loss(vae: DemoVAE, demos: PaddedEpisodes, sets: ContextSets, kl_weight: float,
-                  generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
-    """Per context set: z ~ prod_k q(z | demo_k); the target demo's transitions decoded from z:
-    sum over its steps of ||c_t+1 - dec(z, c_t, a_t)||^2, + kl_weight * KL(prod || N(0, I));
-    averaged over the sets. `recon_per_step` is the error per decoded step."""
+def sample_set_latents(vae: DemoVAE, demos: PaddedEpisodes, sets: ContextSets,
+                       generator: torch.Generator | None = None) -> tuple[torch.Tensor, ...]:
+    """z ~ prod_k q(z | demo_k) for every context set (reparameterised), with the product's
+    mu and logvar (S, z). Each demo a set uses is encoded once, however many sets hold it."""
     used = torch.unique(sets.members[sets.mask > 0])
     where = torch.zeros(len(demos.lengths), dtype=torch.long)
     where[used] = torch.arange(len(used))
     encoded = demos.select(used)
     mu_d, logvar_d = vae.posterior(encoded.contexts, encoded.lengths)
     mu, logvar = product_of_gaussians(mu_d[where[sets.members]], logvar_d[where[sets.members]], sets.mask)
-    z = mu + torch.randn(mu.shape, generator=generator) * torch.exp(0.5 * logvar)
+    return mu + torch.randn(mu.shape, generator=generator) * torch.exp(0.5 * logvar), mu, logvar
+
+
+def demo_vae_loss(vae: DemoVAE, demos: PaddedEpisodes, sets: ContextSets, kl_weight: float,
+                  generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
+    """Per context set: z ~ prod_k q(z | demo_k); the target demo's transitions decoded from z:
+    sum over its steps of ||c_t+1 - dec(z, c_t, a_t)||^2, + kl_weight * KL(prod || N(0, I));
+    averaged over the sets. `recon_per_step` is the error per decoded step."""
+    z, mu, logvar = sample_set_latents(vae, demos, sets, generator)
     target = demos.select(sets.targets)
     steps = target.actions.shape[1]
     pred = vae.decode(z.unsqueeze(1).expand(-1, steps, -1), target.contexts[:, :-1], target.actions)

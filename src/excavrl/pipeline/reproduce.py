@@ -177,11 +177,12 @@ class Pipeline:
             removed = remove_stale(reqs, folder)
             if removed:
                 self.log(f"stage data: re-collecting {', '.join(removed)} (other demonstrator or physics)")
-            copied = copy_recorded(reqs, c.demonstrations_from, folder) if c.demonstrations_from else None
-            if copied is not None and not Path(c.demonstrations_from).is_dir():
+            copied = None
+            if c.demonstrations_from and not Path(c.demonstrations_from).is_dir():
                 self.log(f"stage data: {c.demonstrations_from} (demonstrations_from) is not a folder here; "
                          "simulating every episode")
-            elif copied is not None:
+            elif c.demonstrations_from:
+                copied = copy_recorded(reqs, c.demonstrations_from, folder)
                 self.log(f"stage data: {copied['copied']} episodes copied from {c.demonstrations_from}"
                          + (f" ({copied['not_copied']} there not usable: {copied['why']})" if copied["not_copied"]
                             else ""))
@@ -247,10 +248,9 @@ class Pipeline:
             for name in c.ablations:
                 terrains = [None] if get_ablation(name).kind == "general" else list(c.training_terrains)
                 jobs += [(name, t, seed) for seed in c.train_seeds for t in terrains]
-            if jobs:
-                run_tasks(run_train_job, [self.train_task(*j) for j in jobs], self.job_workers(),
-                          "ablations (IQL variants)", on_result=lambda m: self.log(f"  {m}"),
-                          start_method="forkserver", cpus=c.torch_threads)
+            run_tasks(run_train_job, [self.train_task(*j) for j in jobs], self.job_workers(),
+                      "ablations (IQL variants)", on_result=lambda m: self.log(f"  {m}"),
+                      start_method="forkserver", cpus=c.torch_threads)
             return {}
 
         return self._stage("ablations", key, run)
@@ -280,9 +280,8 @@ class Pipeline:
                 jobs += [("iql", t, seed) for t in c.training_terrains if "iql" in kinds]
             jobs += [("bc", t, seed) for seed in c.train_seeds for t in c.training_terrains if "bc" in kinds]
             tasks = [self.train_task(kind, t, seed) for kind, t, seed in jobs]
-            if tasks:
-                run_tasks(run_train_job, tasks, self.job_workers(), "policies (BC, IQL, general IQL)",
-                          on_result=lambda m: self.log(f"  {m}"), start_method="forkserver", cpus=c.torch_threads)
+            run_tasks(run_train_job, tasks, self.job_workers(), "policies (BC, IQL, general IQL)",
+                      on_result=lambda m: self.log(f"  {m}"), start_method="forkserver", cpus=c.torch_threads)
             return {}
 
         return self._stage("policies", key, run)
@@ -290,19 +289,18 @@ class Pipeline:
     def finetune(self) -> dict:
         c = self.cfg
         # The held-out terrains' demos too (policies depend on the training data only).
-        general, iql = self.wants("general_finetuned"), self.wants("iql_finetuned")
+        kinds = [k for k in ("general", "iql") if self.wants(f"{k}_finetuned")]
         key = {"policies": self.hashes["policies"], "data": self.hashes["data"], "rounds": c.finetune_rounds,
-               "torch_threads": c.torch_threads, "kinds": [general, iql]}
+               "torch_threads": c.torch_threads, "kinds": kinds}
 
         def run(folder: Path) -> dict:
             jobs = []  # held-out terrains first: their episodes are the slowest to simulate
             for seed in c.train_seeds:
-                jobs += [("general", t, seed) for t in c.held_out_terrains + c.training_terrains if general]
-                jobs += [("iql", t, seed) for t in c.training_terrains if iql]
+                jobs += [("general", t, seed) for t in c.held_out_terrains + c.training_terrains if "general" in kinds]
+                jobs += [("iql", t, seed) for t in c.training_terrains if "iql" in kinds]
             tasks = [self.finetune_task(kind, terrain, seed) for kind, terrain, seed in jobs]
-            if tasks:
-                run_tasks(run_finetune_job, tasks, self.job_workers(), "fine-tuning (online IQL)",
-                          on_result=lambda m: self.log(f"  {m}"), start_method="forkserver", cpus=c.torch_threads)
+            run_tasks(run_finetune_job, tasks, self.job_workers(), "fine-tuning (online IQL)",
+                      on_result=lambda m: self.log(f"  {m}"), start_method="forkserver", cpus=c.torch_threads)
             return {}
 
         return self._stage("finetune", key, run)
@@ -430,7 +428,7 @@ class Pipeline:
                 path = self.policy_dir(learned, None if learned == "general" else terrain, c.train_seeds[0])
                 spec = {"kind": "checkpoint", "path": str(path), "z_demo": self.z_demo(terrain)}
                 tasks.append((terrain, learned, spec, str(folder / f"{terrain}_{learned}.png"), seed))
-            # One episode per worker at a time: rendering every frame is the slow part.
+            # One episode per worker at a time: each renders its strip's frames (policies.render).
             done = run_tasks(filmstrip_job, tasks, self.workers, "filmstrips", start_method="forkserver")
             errors = [err for _, _, err in done if err]
             if errors:  # no OpenGL here: the report notes the missing pictures

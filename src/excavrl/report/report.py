@@ -634,7 +634,7 @@ def _md_escape(s: str) -> str:
 def render_markdown(results: dict, tables: list, claims: list[dict], figures: dict[str, Path],
                     skipped: dict) -> str:
     v = results["versions"]
-    methods = [methods_summary(results), ""] if methods_summary(results) else []
+    methods = [line, ""] if (line := methods_summary(results)) else []
     out = [f"# excavrl reproduction report: preset `{results['preset']}`", "",
            f"Git commit `{v.get('git_commit')}`; terrains: training {', '.join(results['terrains']['training'])}; "
            f"held out {', '.join(results['terrains']['held_out']) or 'none'}. How each number is computed: "
@@ -684,7 +684,7 @@ def render_html(results: dict, tables: list, claims: list[dict], figures: dict[s
            f"{e(', '.join(results['terrains']['training']))}; held out "
            f"{e(', '.join(results['terrains']['held_out']) or 'none')}.</p>",
            f"<p>{e(beds_summary(results))}</p>",
-           *([f"<p>{e(methods_summary(results))}</p>"] if methods_summary(results) else []),
+           *([f"<p>{e(line)}</p>"] if (line := methods_summary(results)) else []),
            f"<p>{e(code_summary(results).replace('**', ''))}</p>",
            "<h2>The paper's claims</h2>", f"<p>{e(_claim_counts(claims))}</p>",
            "<table><thead><tr><th>#</th><th>Claim</th><th>Paper</th><th>This run</th><th>Verdict</th>"

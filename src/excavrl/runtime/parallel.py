@@ -48,6 +48,8 @@ def run_tasks(fn: Callable, tasks: Iterable, workers: int, description: str,
     flight, not the finished tasks queued behind a slow one) and returns them in that order.
     """
     tasks = list(tasks)
+    if not tasks:  # nothing to do: no executor, no worker processes, no progress bar
+        return []
     by_index: dict[int, object] = {}
     arrival: list = []
     next_up = [0]  # the next index to hand over in task order
