@@ -14,6 +14,7 @@ EXPECT = {
     "operator_variants": (["--workers", "1"], "cells", {"terrain", "variant", "difference_to_scripted",
                                                        "difference_ci95"}),
     "finetune_actor_lr": ([], "policies", {"policy", "actor_lr", "return_mean", "success_rate"}),
+    "learning_curve": (["--workers", "1"], "rows", {"terrain", "method", "iql_steps", "return_iqm", "seed_means"}),
     "zdemo_target": ([], "cells", {"variant", "single_demo_probe", "raw_statistics_probe", "products_probe"}),
 }
 
@@ -34,3 +35,18 @@ def test_study_runs_at_tiny_scale_and_writes_its_report(name, tmp_path, monkeypa
     if name == "halt_sweep":  # the default threshold given explicitly is the same physics: the same episodes
         at_default = [r for r in report["episodes"] if r["halt_N"] in (None, report["default_halt_N"])]
         assert len({(r["jammed"], r["steps"], r["max_contact_force_N"]) for r in at_default}) == 1
+
+
+def test_learning_curve_rule_picks_the_smallest_count_no_longer_run_beats():
+    verdict = runpy.run_path(str(STUDIES / "learning_curve.py"))["verdict"]
+    rng = __import__("numpy").random.default_rng(0)
+
+    def run(mean):  # one cell of 20 evaluation seeds on one terrain
+        return {"cells": {"sand": {"iql": {"trials": [{"seed": s, "return": mean + rng.normal(0, 1)}
+                                                      for s in range(20)]}}}}
+
+    rising_then_flat = {10: run(-60.0), 20: run(-30.0), 50: run(-30.0)}
+    assert verdict(rising_then_flat)["enough"] == 20
+    still_rising = {10: run(-60.0), 20: run(-45.0), 50: run(-30.0)}
+    assert verdict(still_rising)["enough"] is None
+    assert verdict({10: run(-30.0), 20: run(-60.0)})["enough"] == 10  # longer is worse: 10 is enough
