@@ -166,7 +166,8 @@ def test_report_writes_every_file_and_each_parses(tmp_path):
     _write(out, with_inputs(make_results(), out))
     report = write_report(out, n_boot=N_BOOT)
     names = {p.rsplit("/", 1)[-1] for p in report["files"]}
-    figures = {"duration_force.png", "jamming_free_rate.png", "training_curves.png", "z_demo.png", "filmstrips.png"}
+    figures = {"duration_force.png", "jamming_free_rate.png", "training_curves.png", "z_demo.png",
+               "z_demo_separation.png", "filmstrips.png"}
     assert {"table2.md", "table2.csv", "table3.md", "table3.csv", "report.md", "report.html", "report.json"} <= names
     assert figures <= names, report["skipped"]
     for p in report["files"]:
@@ -497,6 +498,24 @@ def test_pca_of_points_on_a_line_has_one_component():
     proj, frac = fg.pca_2d(points)
     assert frac[0] == pytest.approx(1.0) and frac[1] == pytest.approx(0.0, abs=1e-12)
     assert np.allclose(np.abs(proj[:, 0]), np.abs(t) * np.linalg.norm([1.0, 2.0, 0.5, -1.0, 3.0]))
+
+
+def test_terrain_separation_tells_a_held_out_cluster_apart_from_one_inside_a_training_cluster():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal([0, 0], 0.1, (30, 2)), rng.normal([1, 0], 0.1, (30, 2))
+    apart, inside = rng.normal([0, 3], 0.1, (10, 2)), rng.normal([1, 0], 0.1, (10, 2))
+    points = np.concatenate([a, b, apart])
+    names = ["a"] * 30 + ["b"] * 30 + ["new"] * 10
+    sep = fg.terrain_separation(points, names, ["a", "b"])
+    spread = np.sqrt(np.mean(np.concatenate([np.sum((a - a.mean(0)) ** 2, 1), np.sum((b - b.mean(0)) ** 2, 1)])))
+    assert np.median(sep["new"]["nearest_other"]) == pytest.approx(3.0 / spread, rel=0.1)  # ~20 spreads away
+    assert sep["new"]["own"] is None and not sep["new"]["training"]
+    assert np.median(sep["a"]["own"]) < 1.5 < np.median(sep["a"]["nearest_other"])  # a sits in its own cluster
+    assert set(sep["a"]["nearest_terrain"]) == {"b"}
+    sep = fg.terrain_separation(np.concatenate([a, b, inside]), names, ["a", "b"])
+    assert np.median(sep["new"]["nearest_other"]) < 1.5 and set(sep["new"]["nearest_terrain"]) == {"b"}
+    with pytest.raises(ValueError, match="training terrain"):
+        fg.terrain_separation(apart, ["new"] * 10, ["a"])
 
 
 def test_table_marks_absent_cells_and_mostly_jammed_returns():

@@ -359,6 +359,78 @@ def z_demo_projection(results: dict, path: str | Path) -> Path:
     return _save(fig, path)
 
 
+def terrain_separation(points: np.ndarray, terrains: list[str], training: list[str]) -> dict[str, dict]:
+    """How far each terrain's z_demo points lie from the training terrains' clusters.
+
+    Distances are Euclidean in z_demo, in units of the training terrains' spread (the RMS
+    distance of a training point to its own terrain's centroid). Per terrain: `own` (a
+    training terrain's points to its own centroid), `nearest_other` (each point to the nearest
+    centroid of another training terrain: for a held-out terrain, the nearest training
+    terrain) and that terrain's name per point. A terrain whose points lie apart from every
+    training cluster has nearest_other well above 1; one that a training cluster absorbs has
+    it near or below 1.
+    """
+    z = np.asarray(points, dtype=float)
+    t = np.asarray(terrains)
+    train = [name for name in dict.fromkeys(training) if (t == name).any()]
+    if not train:
+        raise ValueError("terrain_separation needs points of at least one training terrain")
+    centre = {name: z[t == name].mean(axis=0) for name in train}
+    own = np.concatenate([np.linalg.norm(z[t == name] - centre[name], axis=1) for name in train])
+    spread = float(np.sqrt(np.mean(own**2))) or 1.0
+    out = {}
+    for name in dict.fromkeys(t.tolist()):
+        mine = z[t == name]
+        others = [o for o in train if o != name]
+        if not others:
+            continue
+        d = np.stack([np.linalg.norm(mine - centre[o], axis=1) for o in others], axis=1) / spread
+        out[name] = {"training": name in train,
+                     "own": (np.linalg.norm(mine - centre[name], axis=1) / spread).tolist() if name in train else None,
+                     "nearest_other": d.min(axis=1).tolist(),
+                     "nearest_terrain": [others[i] for i in d.argmin(axis=1)]}
+    return out
+
+
+def z_demo_separation(results: dict, path: str | Path) -> Path:
+    """Per terrain, each demo's z_demo distance to the nearest other training terrain's centroid
+    (and, for a training terrain, to its own), in units of the training clusters' spread: does the
+    held-out terrain lie apart from the terrains the policy was trained on?"""
+    z = results.get("z_demo")
+    if not z or len(z["points"]) < 2:
+        raise FigureSkipped("results['z_demo'] is null or has fewer than 2 points")
+    training = list(results["terrains"]["training"])
+    if len(set(z["terrains"]) & set(training)) < 2:
+        raise FigureSkipped("z_demo has points of fewer than 2 training terrains: no cluster to lie apart from")
+    sep = terrain_separation(np.array(z["points"], dtype=float), list(z["terrains"]), training)
+    names = list(sep)
+    fig = _figure(6.4, 0.5 * len(names) + 1.8)
+    ax = fig.subplots()
+    rng = np.random.default_rng(0)
+    for row, name in enumerate(names):
+        s = sep[name]
+        near = np.array(s["nearest_other"])
+        label = "to the nearest other training terrain" if row == 0 else None
+        ax.scatter(near, row + 0.12 + rng.uniform(-0.06, 0.06, near.size), s=14, color=terrain_colour(name),
+                   edgecolor="black", linewidth=0.3, label=label)
+        if s["own"] is not None:
+            own = np.array(s["own"])
+            ax.scatter(own, row - 0.18 + rng.uniform(-0.05, 0.05, own.size), s=10, marker="x", color="grey",
+                       linewidth=0.8, label="to its own centroid" if row == 0 else None)
+        ax.text(near.max() * 1.02 if near.size else 0, row + 0.12, f" median {np.median(near):.1f}", va="center",
+                fontsize=7)
+    ax.axvline(1.0, color="black", linewidth=0.8, linestyle="--")
+    ax.set_yticks(range(len(names)), [terrain_label(n) + ("" if sep[n]["training"] else "\n(held out)")
+                                       for n in names])
+    ax.invert_yaxis()
+    ax.set_xlabel("distance in z_demo / the training terrains' spread (RMS distance to own centroid)")
+    ax.set_title("Does each demo's z_demo lie apart from the other terrains' clusters?\n"
+                 "one point per demo; dashed: one spread", fontsize=9)
+    ax.grid(alpha=0.3, axis="x")
+    ax.legend(fontsize="small", loc="lower right")
+    return _save(fig, path)
+
+
 def filmstrips(results: dict, out_dir: str | Path, path: str | Path, notes: list[str] | None = None) -> Path:
     """One row per terrain: the vertical_downward and learned-policy (iql) pictures; missing ones say so."""
     import matplotlib.image as mpimg

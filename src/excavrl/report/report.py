@@ -509,6 +509,9 @@ FIGURES = {  # file -> caption
                              "bands over trials (pooled panel).",
     "training_curves.png": "Training losses, one panel per method, loss and terrain; one line per training seed.",
     "z_demo.png": "z_demo of each demonstration subset, first two principal components, by terrain.",
+    "z_demo_separation.png": "Each demo's z_demo distance to the nearest other training terrain's centroid (and to "
+                             "its own), in units of the training clusters' spread: the held-out terrain lies "
+                             "apart when its distances are well above 1.",
     "filmstrips.png": "Vertical downward vs learned policy (IQL), one row per terrain.",
 }
 
@@ -522,6 +525,7 @@ def _make_figures(results: dict, stats: dict, out_dir: Path, skipped: dict) -> d
         "jamming_free_rate.png": lambda p: fg.jamming_free(results, stats, p),
         "training_curves.png": lambda p: fg.training_curves(results, out_dir, p, notes["training_curves.png"]),
         "z_demo.png": lambda p: fg.z_demo_projection(results, p),
+        "z_demo_separation.png": lambda p: fg.z_demo_separation(results, p),
         "filmstrips.png": lambda p: fg.filmstrips(results, out_dir, p, notes["filmstrips.png"]),
     }
     made = {}
