@@ -1,7 +1,8 @@
-"""compare-sources: both demonstrators on the teleop dataset's seeds, paired per seed."""
+"""The demonstrators: compare-sources pairs both per seed; the scripted demonstrator's stall rule."""
 
 import json
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -76,3 +77,53 @@ def test_compare_sources_resumes_from_its_episode_log_and_extends_it(tmp_path):
     assert len(set(keys)) == 6 and len(keys) == 4 + 1 + 2
     assert third["episodes"][:4] == first["episodes"]
     assert all(e["return"] != 99.0 for e in third["episodes"])
+
+
+def _actions(rules, depths):
+    """The scripted demonstrator's parameters for observations at these depths (F_z 10 N)."""
+    from excavrl.policies.baselines import Scripted
+    from excavrl.primitives import action_to_params
+
+    policy = Scripted(rules)
+    policy.reset(np.random.default_rng(7))
+    obs = np.zeros(9)
+    out = []
+    for d in depths:
+        obs[1], obs[7] = -d, 10.0
+        out.append(action_to_params(policy.act(obs.copy())))
+    return np.array(out)
+
+
+def test_the_stall_rule_leaves_a_progressing_episode_alone_and_works_a_stalled_bucket_loose():
+    from excavrl.policies.baselines import ScriptedRules
+
+    off, on = ScriptedRules(), ScriptedRules(stall_window_steps=10)
+    deeper = np.arange(40) * 0.004  # 4 mm per step: never stalled
+    assert np.array_equal(_actions(off, deeper), _actions(on, deeper))
+    stuck = np.r_[np.arange(5) * 0.004, np.full(35, 0.016)]  # deepest at step 5, then no progress
+    a_off, a_on = _actions(off, stuck), _actions(on, stuck)
+    assert np.array_equal(a_off[:14], a_on[:14])  # the first 10 steps without progress: still v2
+    stalled = a_on[14:]
+    assert (stalled[:, 7] >= 60.0).all() and (stalled[:, 5] >= 0.15).all() and (stalled[:, 2] >= 0.0225).all()
+    assert (stalled[:, 3] != 0.0).all()  # rotates in every step
+    assert (a_off[14:, 3] == 0.0).any() and (a_off[14:, 7] < 60.0).any()
+
+    from excavrl.policies.baselines import Scripted
+
+    policy = Scripted(on)
+    policy.reset(np.random.default_rng(0))
+    obs = np.zeros(9)
+    states = []
+    for d in np.r_[np.full(12, 0.016), 0.018, 0.02, 0.02]:  # stalled; 2 mm is not progress, 4 mm is
+        obs[1] = -d
+        states.append(policy.stalled(obs))
+    assert states == [False] * 10 + [True] * 3 + [False] * 2  # progress at step 1, stalled from step 11
+
+
+def test_stall_rule_ranges_outside_table_1_are_refused():
+    from excavrl.policies.baselines import ScriptedRules
+
+    with pytest.raises(ValueError, match="stall_F_lim_z_N"):
+        ScriptedRules(stall_F_lim_z_N=(60.0, 90.0))
+    with pytest.raises(ValueError, match="stall_window_steps"):
+        ScriptedRules(stall_window_steps=-1)

@@ -15,6 +15,8 @@ EXPECT = {
                                                        "difference_ci95"}),
     "finetune_actor_lr": ([], "policies", {"policy", "actor_lr", "return_mean", "success_rate"}),
     "learning_curve": (["--workers", "1"], "rows", {"terrain", "method", "iql_steps", "return_iqm", "seed_means"}),
+    "scripted_variants": (["--workers", "1"], "cells", {"terrain", "variant", "success", "jam",
+                                                        "difference_to_today"}),
     "zdemo_target": ([], "cells", {"variant", "single_demo_probe", "raw_statistics_probe", "products_probe"}),
 }
 

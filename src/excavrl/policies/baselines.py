@@ -39,6 +39,26 @@ class ScriptedRules:
     back_off_probability: float = 0.6  # chance of an upward v_z when F_z is high
     sweep_segment_steps: tuple[int, int] = (3, 8)  # keep a sweep direction this many steps
     rotate_probability: float = 0.5  # chance of rotating at all in a step
+    # The stall rule (off at 0): when the deepest depth reached has not grown by
+    # `stall_progress_m` for `stall_window_steps` agent steps, the demonstrator works the
+    # bucket loose: it rotates in every step and draws F_lim_z, a_lim and d_lim_x from the
+    # top of Table 1's ranges below, until it gets `stall_progress_m` deeper. Why: failed
+    # episodes stall 30-48 mm deep, their resistance just over the F_lim_z drawn, and get
+    # deeper only when a sweep or rotation loosens the bed (docs/physics.md, "Phenomena").
+    stall_window_steps: int = 0
+    stall_progress_m: float = 0.003
+    stall_F_lim_z_N: tuple[float, float] = (60.0, 70.0)
+    stall_a_lim_rad: tuple[float, float] = (0.15, 0.2)
+    stall_d_lim_x_m: tuple[float, float] = (0.0225, 0.03)
+
+    def __post_init__(self) -> None:
+        if self.stall_window_steps < 0:
+            raise ValueError(f"ScriptedRules.stall_window_steps={self.stall_window_steps}: give 0 (off) or more steps.")
+        for name, index in (("stall_F_lim_z_N", 7), ("stall_a_lim_rad", 5), ("stall_d_lim_x_m", 2)):
+            low, high = getattr(self, name)
+            if not PARAMETER_LOW[index] <= low <= high <= PARAMETER_HIGH[index]:
+                raise ValueError(f"ScriptedRules.{name}=({low}, {high}) must be an interval inside Table 1's "
+                                 f"[{PARAMETER_LOW[index]}, {PARAMETER_HIGH[index]}].")
 
 
 class Scripted:
@@ -50,6 +70,7 @@ class Scripted:
     when it backs off with probability `back_off_probability`; (2) the sweep keeps one
     direction for a random 3-8 steps so it really sweeps; (3) it rotates in half the
     steps. Safe (the primitives' limits do the rest) but slow and erratic: sub-optimal.
+    An optional fourth rule works a stalled bucket loose (`ScriptedRules.stall_window_steps`).
     """
 
     name = "scripted"
@@ -63,11 +84,24 @@ class Scripted:
         self.rng = np.random.default_rng(0)
         self._sweep_sign = 1.0
         self._sweep_left = 0
+        self._step = 0
+        self._mark_depth, self._mark_step = 0.0, 0
 
     def reset(self, rng: np.random.Generator) -> None:
         self.rng = rng
         self._sweep_sign = float(rng.choice([-1.0, 1.0]))
         self._sweep_left = int(rng.integers(*self.rules.sweep_segment_steps, endpoint=True))
+        self._step = 0
+        self._mark_depth, self._mark_step = 0.0, 0  # the stall rule's last progress
+
+    def stalled(self, obs: np.ndarray) -> bool:
+        """The stall rule's state after this observation (always False with the rule off)."""
+        r = self.rules
+        self._step += 1
+        depth = -float(obs[1])
+        if depth >= self._mark_depth + r.stall_progress_m:
+            self._mark_depth, self._mark_step = depth, self._step
+        return r.stall_window_steps > 0 and self._step - self._mark_step >= r.stall_window_steps
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         r, rng = self.rules, self.rng
@@ -77,8 +111,13 @@ class Scripted:
             self._sweep_left = int(rng.integers(*r.sweep_segment_steps, endpoint=True))
         self._sweep_left -= 1
         p[0] = self._sweep_sign * abs(p[0])
-        if rng.random() > r.rotate_probability:
+        stalled = self.stalled(obs)
+        if rng.random() > r.rotate_probability and not stalled:
             p[3] = 0.0
+        if stalled:  # extra draws only here: with the rule off, v2's episodes are unchanged
+            p[7] = rng.uniform(*r.stall_F_lim_z_N)
+            p[5] = rng.uniform(*r.stall_a_lim_rad)
+            p[2] = rng.uniform(*r.stall_d_lim_x_m)
         fz = float(obs[7])
         p_down = 1.0 - r.back_off_probability if fz > r.back_off_force_N else r.down_probability
         p[6] = -abs(p[6]) if rng.random() < p_down else abs(p[6])
