@@ -8,7 +8,9 @@ variant and today's rules run on the seeds `excavrl check-sim` gives the scripte
 demonstrator (2000 + i, training beds), so a variant is paired with today's demonstrator
 on the same bed and contact point; per terrain and variant: success and jam rates with
 Wilson 95% intervals, mean steps, the mean return and its difference to today's paired by
-seed (95% bootstrap interval). Episodes are logged to OUT/scripted_variants.json.episodes.jsonl
+seed (95% bootstrap interval). `--today-from` takes today's episodes from a check-sim
+episode log instead of running them again (those of today's physics and rules only).
+Episodes are logged to OUT/scripted_variants.json.episodes.jsonl
 as they finish, and a rerun runs only what the log lacks (the study runs in pieces).
 
 The bar a variant must clear to replace today's rules was set before any full run, from the
@@ -24,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from excavrl.checks.check_sim import sim_key
+from excavrl.envs import PenetrationConfig
 from excavrl.envs.config import physics_key
 from excavrl.pipeline.evaluate import trial_metrics
 from excavrl.policies.baselines import Scripted, ScriptedRules
@@ -58,12 +62,33 @@ def episode(task: tuple) -> dict:
             "physics": physics_key(terrain), "demonstrator": Scripted.version, **m}
 
 
+def today_from_check_sim(path: Path, terrains, seeds) -> list[dict]:
+    """Today's scripted episodes on these terrains and seeds from a check-sim episode log, as this
+    study's rows (only those check-sim ran with today's physics and demonstrator version)."""
+    rows = []
+    for line in path.read_text().splitlines():
+        r = json.loads(line)
+        if (r.get("policy") == "scripted" and not r.get("fixed") and r["terrain"] in terrains
+                and r["seed"] in seeds and r.get("sim_key") == sim_key(r["terrain"], "scripted")):
+            task = (r["terrain"], "today", {}, r["seed"])
+            rows.append({"task_key": _key(task), "terrain": r["terrain"], "variant": "today", "overrides": {},
+                         "physics": physics_key(r["terrain"]), "demonstrator": Scripted.version,
+                         "seed": r["seed"], "train_seed": None, "return": r["episode_return"],
+                         "success": r["success"], "jammed": r["jammed"], "steps": r["steps"],
+                         "duration_s": r["steps"] / PenetrationConfig().agent_rate_hz,
+                         "mean_contact_force_N": r["mean_contact_force_N"],
+                         "max_contact_force_N": r["max_contact_force_N"], "unstable": r["unstable"],
+                         "bed": r["bed"], "from": str(path)})
+    return rows
+
+
 def _rate(flags) -> dict:
     k, n = int(np.sum(flags)), len(flags)
     return {"rate": k / n, "ci95": list(wilson_ci(k, n))}
 
 
-def main(scale: str, out: Path, workers: int, terrains=None, variants: dict | None = None) -> dict:
+def main(scale: str, out: Path, workers: int, terrains=None, variants: dict | None = None,
+         today_from: Path | None = None) -> dict:
     default_terrains, n, default_variants = SCALES[scale]
     terrains = tuple(terrains or default_terrains)
     variants = variants or default_variants
@@ -76,6 +101,14 @@ def main(scale: str, out: Path, workers: int, terrains=None, variants: dict | No
     tasks = [(t, name, o, s) for t in terrains for name, o in everything.items() for s in seeds]
     log = out / "scripted_variants.json.episodes.jsonl"
     out.mkdir(parents=True, exist_ok=True)
+    if today_from is not None:
+        known = set()
+        if log.exists():
+            known = {json.loads(line)["task_key"] for line in log.read_text().splitlines() if line.strip()}
+        with log.open("a") as f:
+            for row in today_from_check_sim(Path(today_from), terrains, set(seeds)):
+                if row["task_key"] not in known:
+                    f.write(json.dumps(row) + "\n")
     rows = run_resumable(episode, tasks, _key, log,
                          lambda row: row.get("physics") == physics_key(row["terrain"])
                          and row.get("demonstrator") == Scripted.version, workers, "scripted variants")
@@ -117,6 +150,9 @@ if __name__ == "__main__":
     ap.add_argument("--out", type=Path, default=Path(__file__).with_suffix(""))
     ap.add_argument("--workers", type=int, default=0, help="tasks at once (0: the CPUs this process may use)")
     ap.add_argument("--terrain", action="append", help="a terrain id (repeatable; default: the scale's)")
+    ap.add_argument("--today-from", type=Path, help="a check-sim episode log (.episodes.jsonl) holding today's "
+                                                    "scripted episodes on these seeds")
     ap.add_argument("--variant", type=variant, action="append", help="NAME=JSON of ScriptedRules fields (repeatable)")
     a = ap.parse_args()
-    main(a.scale, a.out, a.workers or default_workers(), a.terrain, dict(a.variant) if a.variant else None)
+    main(a.scale, a.out, a.workers or default_workers(), a.terrain, dict(a.variant) if a.variant else None,
+         a.today_from)
