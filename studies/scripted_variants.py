@@ -1,7 +1,7 @@
 """Scripted-demonstrator variants against today's rules, paired on check-sim's seeds and beds.
 
     python studies/scripted_variants.py --scale full --out studies/scripted_variants \
-        [--terrain sand --terrain marble_chips] [--variant 'stall={"stall_window_steps": 10}' ...]
+        [--terrain sand --terrain marble_chips] [--variant 'no_stall={"stall_window_steps": 0}' ...]
 
 Each variant is `ScriptedRules` fields overriding today's rules ('{}' is today's). Every
 variant and today's rules run on the seeds `excavrl check-sim` gives the scripted
@@ -15,7 +15,9 @@ as they finish, and a rerun runs only what the log lacks (the study runs in piec
 
 The bar a variant must clear to replace today's rules was set before any full run, from the
 testbed issue's item 4: on every training terrain, success >= 0.8 and jam rate <= 0.1 over
-check-sim's 20 seeds, with fragmented rocks still the hardest terrain by return.
+check-sim's 20 seeds, with fragmented rocks still the hardest terrain by return. The stall
+rule (demonstrator v3) cleared it against v2 (`docs/data.md`, "Scripted demonstrator v3";
+`docs/results/scripted-variants/`); the default variant is now v2's rules without it.
 """
 
 from __future__ import annotations
@@ -40,8 +42,8 @@ from excavrl.terrains import HELD_OUT_TERRAINS, TRAINING_TERRAINS, get_terrain
 
 CHECK_SIM_SCRIPTED_SEED = 2000  # excavrl check-sim's first scripted seed
 SCALES = {  # terrains, seeds per terrain, variants
-    "tiny": (("sand",), 1, {"stall": {"stall_window_steps": 10}}),
-    "full": (TRAINING_TERRAINS + HELD_OUT_TERRAINS, 20, {"stall": {"stall_window_steps": 10}}),
+    "tiny": (("sand",), 1, {"no_stall": {"stall_window_steps": 0}}),
+    "full": (TRAINING_TERRAINS + HELD_OUT_TERRAINS, 20, {"no_stall": {"stall_window_steps": 0}}),
 }
 
 
@@ -140,7 +142,7 @@ def variant(text: str) -> tuple[str, dict]:
     name, sep, fields = text.partition("=")
     if not sep or name == "today":
         raise argparse.ArgumentTypeError(f"--variant {text!r}: write NAME=JSON (NAME not 'today'), "
-                                         "e.g. 'stall={\"stall_window_steps\": 10}'")
+                                         "e.g. 'no_stall={\"stall_window_steps\": 0}'")
     return name, json.loads(fields)
 
 

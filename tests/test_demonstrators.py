@@ -97,7 +97,7 @@ def _actions(rules, depths):
 def test_the_stall_rule_leaves_a_progressing_episode_alone_and_works_a_stalled_bucket_loose():
     from excavrl.policies.baselines import ScriptedRules
 
-    off, on = ScriptedRules(), ScriptedRules(stall_window_steps=10)
+    off, on = ScriptedRules(stall_window_steps=0), ScriptedRules(stall_window_steps=10)
     deeper = np.arange(40) * 0.004  # 4 mm per step: never stalled
     assert np.array_equal(_actions(off, deeper), _actions(on, deeper))
     stuck = np.r_[np.arange(5) * 0.004, np.full(35, 0.016)]  # deepest at step 5, then no progress

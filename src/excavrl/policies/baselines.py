@@ -39,13 +39,14 @@ class ScriptedRules:
     back_off_probability: float = 0.6  # chance of an upward v_z when F_z is high
     sweep_segment_steps: tuple[int, int] = (3, 8)  # keep a sweep direction this many steps
     rotate_probability: float = 0.5  # chance of rotating at all in a step
-    # The stall rule (off at 0): when the deepest depth reached has not grown by
+    # The stall rule (v3; off at 0): when the deepest depth reached has not grown by
     # `stall_progress_m` for `stall_window_steps` agent steps, the demonstrator works the
     # bucket loose: it rotates in every step and draws F_lim_z, a_lim and d_lim_x from the
     # top of Table 1's ranges below, until it gets `stall_progress_m` deeper. Why: failed
     # episodes stall 30-48 mm deep, their resistance just over the F_lim_z drawn, and get
     # deeper only when a sweep or rotation loosens the bed (docs/physics.md, "Phenomena").
-    stall_window_steps: int = 0
+    # 10 steps (1 s) and 3 mm: the simulated operator's stall test, over a second of pushing.
+    stall_window_steps: int = 10
     stall_progress_m: float = 0.003
     stall_F_lim_z_N: tuple[float, float] = (60.0, 70.0)
     stall_a_lim_rad: tuple[float, float] = (0.15, 0.2)
@@ -70,14 +71,15 @@ class Scripted:
     when it backs off with probability `back_off_probability`; (2) the sweep keeps one
     direction for a random 3-8 steps so it really sweeps; (3) it rotates in half the
     steps. Safe (the primitives' limits do the rest) but slow and erratic: sub-optimal.
-    An optional fourth rule works a stalled bucket loose (`ScriptedRules.stall_window_steps`).
+    A fourth rule works a stalled bucket loose (`ScriptedRules.stall_window_steps`).
     """
 
     name = "scripted"
     raw_velocity = False
     # Bump when the rules change: a collection never mixes two versions.
-    # v1: back-off at 45 N (0.6 of a 75 N halt); v2: at 60 N (0.6 of the 100 N halt).
-    version = 2
+    # v1: back-off at 45 N (0.6 of a 75 N halt); v2: at 60 N (0.6 of the 100 N halt);
+    # v3: the stall rule (studies/scripted_variants.py; docs/data.md, "Scripted demonstrator v3").
+    version = 3
 
     def __init__(self, rules: ScriptedRules = ScriptedRules()):
         self.rules = rules
@@ -114,7 +116,7 @@ class Scripted:
         stalled = self.stalled(obs)
         if rng.random() > r.rotate_probability and not stalled:
             p[3] = 0.0
-        if stalled:  # extra draws only here: with the rule off, v2's episodes are unchanged
+        if stalled:  # extra draws only here: with the rule off (0), v2's episodes are unchanged
             p[7] = rng.uniform(*r.stall_F_lim_z_N)
             p[5] = rng.uniform(*r.stall_a_lim_rad)
             p[2] = rng.uniform(*r.stall_d_lim_x_m)
