@@ -472,20 +472,20 @@ CLAIMS: tuple[Callable[[dict, dict], dict], ...] = (claim_beats_fixed_action, cl
 RESTS_ON = {
     0: "The constant action was searched on training beds only (a grid over v_z, F_lim_z and a sweep or "
        "rotation; its budget is in the fixed_action stage's record); sweep and rotate oscillate between "
-       "their limits on their own, so part of any policy's return is the primitives'. The 4-of-5 count is "
-       "the project's.",
+       "their limits on their own, so part of any policy's return is the primitives'. The count (4 of 5 "
+       "at the paper's scale) is the project's.",
     1: "The 100 N halt was set from the robot's reflex (30 N above Table 1's largest limit) before any "
        "plunge was measured; beds leave >= 1 median particle of dynamic material under the target "
-       "(check-sim). The 0.8 jam-rate bar and the 4-of-5 count are the project's reading of the paper's "
-       "'Jamming'.",
+       "(check-sim). The 0.8 jam-rate bar and the count (4 of 5 at the paper's scale) are the project's "
+       "reading of the paper's 'Jamming'.",
     2: "Both learn from the same datasets (training beds) and run on the same evaluation seeds and beds, "
        "never used for training; IQL's settings are the reference implementation's locomotion values "
        "(expectile 0.7, beta 3), with fewer updates (docs/learning.md).",
     3: "penetrate lifts at F_lim_z <= 70 N (Table 1), under the 100 N halt, so part of the gentleness is "
-       "built into the primitives; the demonstrations are rerun on the evaluation seeds. The 4-of-5 count "
-       "is the project's.",
+       "built into the primitives; the demonstrations are rerun on the evaluation seeds. The count (4 of 5 "
+       "at the paper's scale) is the project's.",
     4: "Fine-tuning collects its episodes on training beds and is evaluated on evaluation beds; "
-       "3 of 5 is the paper's own count.",
+       "the count (3 of 5) is the paper's own.",
     5: "The success bar follows the demonstrators on each terrain (at most 0.8, the project's); 'no jam' "
        "on the unseen terrain needs >= 10 trials (the paper's trials per cell).",
     6: "Pooled over the training terrains where both were evaluated, compared at every observed maximum "
