@@ -14,7 +14,6 @@ Writes OUT/operator_variants.json.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +23,7 @@ from excavrl.policies.baselines import make_policy
 from excavrl.policies.operator import OperatorModel, SimulatedOperator
 from excavrl.policies.rollout import run_episode
 from excavrl.report.stats import paired_difference
+from excavrl.runtime.arguments import named_fields
 from excavrl.runtime.files import write_json_atomic
 from excavrl.runtime.parallel import default_workers, env_for, run_tasks
 from excavrl.runtime.seeds import TELEOP_SEED_BASE
@@ -82,11 +82,10 @@ def main(scale: str, out: Path, workers: int, variants: dict | None = None) -> d
 
 
 def variant(text: str) -> tuple[str, dict]:
-    name, sep, fields = text.partition("=")
-    if not sep:
-        raise argparse.ArgumentTypeError(f"--variant {text!r}: write NAME=JSON, "
-                                         "e.g. 'gentle={\"comfort_max_N\": 45}'")
-    return name, json.loads(fields)
+    try:
+        return named_fields(text, "--variant", """'gentle={"comfort_max_N": 45}'""")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 if __name__ == "__main__":

@@ -35,6 +35,7 @@ from excavrl.pipeline.evaluate import trial_metrics
 from excavrl.policies.baselines import Scripted, ScriptedRules
 from excavrl.policies.rollout import run_episode
 from excavrl.report.stats import paired_difference, wilson_ci
+from excavrl.runtime.arguments import named_fields
 from excavrl.runtime.episode_log import run_resumable
 from excavrl.runtime.files import write_json_atomic
 from excavrl.runtime.parallel import default_workers, env_for
@@ -139,11 +140,10 @@ def main(scale: str, out: Path, workers: int, terrains=None, variants: dict | No
 
 
 def variant(text: str) -> tuple[str, dict]:
-    name, sep, fields = text.partition("=")
-    if not sep or name == "today":
-        raise argparse.ArgumentTypeError(f"--variant {text!r}: write NAME=JSON (NAME not 'today'), "
-                                         "e.g. 'no_stall={\"stall_window_steps\": 0}'")
-    return name, json.loads(fields)
+    try:
+        return named_fields(text, "--variant", """'no_stall={"stall_window_steps": 0}'""", reserved=("today",))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 if __name__ == "__main__":

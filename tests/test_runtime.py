@@ -95,3 +95,14 @@ def test_versions_name_the_package_version_written_once():
     pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
     assert "version" in pyproject["project"]["dynamic"] and "version" not in pyproject["project"]
     assert provenance.versions()["excavrl"] == excavrl.__version__
+
+
+def test_named_fields_reads_name_equals_json_and_names_what_is_wrong():
+    from excavrl.runtime.arguments import named_fields
+
+    got = named_fields('stall={"stall_window_steps": 10}', "--variant", "e.g.")
+    assert got == ("stall", {"stall_window_steps": 10})
+    for text, says in (("stall", "NAME=JSON"), ("today={}", "not 'today'"), ("x={oops", "not JSON"),
+                       ("x=[1]", "an object"), ("={}", "NAME=JSON")):
+        with pytest.raises(ValueError, match=f"--variant '.*'.*{says}"):
+            named_fields(text, "--variant", "'no_stall={}'", reserved=("today",))

@@ -7,6 +7,7 @@ seen and the valid range, and write nothing.
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -42,6 +43,20 @@ def seed(value: int, option: str = "--seed") -> int:
     if not 0 <= value <= MAX_SEED:
         raise ValueError(f"{option} {value}: give a seed from 0 to {MAX_SEED:,}.")
     return value
+
+
+def named_fields(text: str, option: str, example: str, reserved: tuple[str, ...] = ()) -> tuple[str, dict]:
+    """(NAME, fields) from 'NAME=JSON' (a study's variant of a dataclass's fields), or a ValueError
+    naming `option`, the text and a correct `example`."""
+    name, sep, fields = text.partition("=")
+    try:
+        value = json.loads(fields) if sep else None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{option} {text!r}: the part after '=' is not JSON ({exc}); e.g. {example}") from None
+    if not sep or not name or name in reserved or not isinstance(value, dict):
+        taken = f" (NAME not {', '.join(map(repr, reserved))})" if reserved else ""
+        raise ValueError(f"{option} {text!r}: write NAME=JSON{taken}, the JSON an object of fields; e.g. {example}")
+    return name, value
 
 
 def _first_existing(path: Path) -> Path:
