@@ -116,7 +116,7 @@ def test_the_stall_rule_leaves_a_progressing_episode_alone_and_works_a_stalled_b
     states = []
     for d in np.r_[np.full(12, 0.016), 0.018, 0.02, 0.02]:  # stalled; 2 mm is not progress, 4 mm is
         obs[1] = -d
-        states.append(policy.stalled(obs))
+        states.append(policy.track_stall(obs))
     assert states == [False] * 10 + [True] * 3 + [False] * 2  # progress at step 1, stalled from step 11
 
 

@@ -96,8 +96,8 @@ class Scripted:
         self._step = 0
         self._mark_depth, self._mark_step = 0.0, 0  # the stall rule's last progress
 
-    def stalled(self, obs: np.ndarray) -> bool:
-        """The stall rule's state after this observation (always False with the rule off)."""
+    def track_stall(self, obs: np.ndarray) -> bool:
+        """Record this step's depth; whether the bucket is now stalled (never with the rule off)."""
         r = self.rules
         self._step += 1
         depth = -float(obs[1])
@@ -113,7 +113,7 @@ class Scripted:
             self._sweep_left = int(rng.integers(*r.sweep_segment_steps, endpoint=True))
         self._sweep_left -= 1
         p[0] = self._sweep_sign * abs(p[0])
-        stalled = self.stalled(obs)
+        stalled = self.track_stall(obs)
         if rng.random() > r.rotate_probability and not stalled:
             p[3] = 0.0
         if stalled:  # extra draws only here: with the rule off (0), v2's episodes are unchanged
