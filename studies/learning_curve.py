@@ -14,7 +14,8 @@ full: 10k, 20k, 50k and 100k updates, training seeds 0-2, 10 trials per seed and
 the evaluation beds (30 per cell). tiny: the tiny preset's sand at 20 and 40 updates.
 
 Each run resumes where it stopped (reproduce's stages and checkpoints), so the study can be
-run in pieces; OUT/learning_curve.json is rewritten after every finished count.
+run in pieces; OUT/learning_curve.json is rewritten after every finished count, its verdict
+read from the counts finished so far (`complete` says when that is all of them).
 
 The rule that reads the curve (`RULE`) was fixed before any full run (issue "evidence a
 reviewer accepts", item 4).
@@ -93,8 +94,8 @@ def curve_rows(results: dict[int, dict], methods: list[str]) -> list[dict]:
 
 
 def verdict(results: dict[int, dict], method: str = "iql") -> dict:
-    """The module docstring's rule: per pair (N, larger N') the paired IQM difference N' - N, and
-    the smallest N that no larger count beats on any terrain."""
+    """`RULE` over the counts in `results`: per pair (N, larger N') the paired IQM difference
+    N' - N, and the smallest N that no larger count beats on any terrain."""
     counts = sorted(results)
     terrains = sorted({t for r in results.values() for t in r["cells"]})
     pairs, beaten, undecided = [], set(), set()
@@ -186,6 +187,8 @@ def main() -> None:
         rows = curve_rows(results, methods)
         write_json_atomic(out / "learning_curve.json",
                           {"scale": args.scale, "counts": list(counts), "finished": sorted(results),
+                           # the verdict reads the finished counts only: final once every count is
+                           "complete": sorted(results) == sorted(counts),
                            "methods": methods, "rows": rows, "verdict": verdict(results),
                            "versions": results[n]["versions"]})
         figure(rows, out / "learning_curve.png")
