@@ -129,26 +129,28 @@ def figure(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     terrains = sorted({r["terrain"] for r in rows})
-    fig, axes = plt.subplots(1, len(terrains), figsize=(4.2 * len(terrains), 3.4), squeeze=False)
+    fig, axes = plt.subplots(1, len(terrains), figsize=(4.2 * len(terrains), 3.7), squeeze=False)
     for ax, terrain in zip(axes[0], terrains, strict=True):
         for method in sorted({r["method"] for r in rows}):
             mine = sorted((r for r in rows if r["terrain"] == terrain and r["method"] == method),
                           key=lambda r: r["iql_steps"])
             x = [r["iql_steps"] for r in mine]
-            line = ax.plot(x, [r["return_iqm"] for r in mine], marker="o", label=f"{method} (IQM, 95% CI)")[0]
-            low, high = ([np.nan if r["return_iqm_ci"][i] is None else r["return_iqm_ci"][i] for r in mine]
+            y = np.array([r["return_iqm"] for r in mine])
+            low, high = (np.array([np.nan if r["return_iqm_ci"][i] is None else r["return_iqm_ci"][i] for r in mine])
                          for i in (0, 1))
-            ax.fill_between(x, low, high,
-                            color=line.get_color(), alpha=0.2, linewidth=0)
-            for seed in sorted({s for r in mine for s in r["seed_means"]}):
+            line = ax.errorbar(x, y, yerr=[y - low, high - y], marker="o", capsize=4,
+                               label=f"{method} (IQM, 95% CI)")[0]
+            ax.fill_between(x, low, high, color=line.get_color(), alpha=0.15, linewidth=0)
+            for i, seed in enumerate(sorted({s for r in mine for s in r["seed_means"]})):
                 ax.plot(x, [r["seed_means"].get(seed, np.nan) for r in mine], color=line.get_color(),
-                        linewidth=0.7, alpha=0.6)
+                        linewidth=0.7, alpha=0.6, marker=".", label="one training seed's mean" if i == 0 else None)
         ax.set_xscale("log")
         ax.set_title(terrain.replace("_", " "))
         ax.set_xlabel("offline IQL updates")
-        ax.set_ylabel("return (thin: one training seed's mean)")
-        ax.legend(fontsize=8)
-    fig.tight_layout()
+        ax.set_ylabel("return")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
