@@ -128,7 +128,8 @@ def main(scale: str, out: Path, workers: int, terrains=None, variants: dict | No
                           "mean_max_contact_force_N": float(np.mean([r["max_contact_force_N"] for r in mine])),
                           "difference_to_today": d["mean"], "difference_ci95": [d["ci_low"], d["ci_high"]],
                           "better_on_seeds": d["a_better"]})
-    report = {"scale": scale, "seeds": seeds, "terrains": list(terrains), "cells": cells, "episodes": rows}
+    # The episodes themselves are in the log beside it (one copy, the one a rerun resumes from).
+    report = {"scale": scale, "seeds": seeds, "terrains": list(terrains), "cells": cells, "episode_log": str(log)}
     write_json_atomic(out / "scripted_variants.json", report)
     for c in cells:
         lo, hi = c["difference_ci95"]
