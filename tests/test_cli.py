@@ -120,7 +120,7 @@ def test_check_sim_rebuilt_from_a_complete_log_settles_no_beds(tmp_path, monkeyp
     from excavrl.checks import check_sim
 
     asked = []
-    monkeypatch.setattr(check_sim, "prepare_beds", lambda terrains, workers, beds=None: asked.append(list(terrains)))
+    monkeypatch.setattr(check_sim, "prepare_beds", lambda beds, workers: asked.append(sorted({t for t, _ in beds})))
     out = str(tmp_path / "check.json")
     check_sim.check_sim(["sand"], episodes=1, random_episodes=0, workers=1, json_path=out)
     check_sim.check_sim(["sand"], episodes=1, random_episodes=0, workers=1, json_path=out)

@@ -5,6 +5,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from excavrl.pipeline.config import ReproduceConfig, preset
@@ -218,6 +219,10 @@ def test_tiny_pipeline_end_to_end_resumes_after_an_interruption(tmp_path):
     for name in ("table2.csv", "table3.csv"):
         rows = list(csv.DictReader(open(tmp_path / name)))
         assert rows and "return_mean" in rows[0]
+    # The filmstrips show the first evaluation trial of the plunge and the row's policy on each
+    # terrain, rendered from the states those trials recorded.
+    assert len(list((tmp_path / "evaluate" / "states").glob("*.npz"))) == 4
+    assert set(results["filmstrips"]) == {"sand", "wood_blocks"}
     html = (tmp_path / "report.html").read_text()
     assert "data:image/png;base64," in html and len(report["claims"]) == 7
     assert "every evaluation ran on evaluation beds" in html and "Code behind these numbers" in html
@@ -269,6 +274,33 @@ def test_evaluate_cells_with_a_log_runs_only_the_trials_it_lacks(monkeypatch, tm
     other = {"a": ("sand", {"kind": "checkpoint", "path": "p", "z_demo": [0.6]}, 0)}  # another policy: runs anew
     ev.evaluate_cells(other, [7], workers=1, log=log)
     assert ran == [7, 8, 9, 7]
+
+
+def test_an_evaluation_trial_records_the_filmstrip_states_the_picture_is_rendered_from(tmp_path):
+    """The filmstrip of an evaluation trial, rendered from the states that trial recorded, is
+    the filmstrip of simulating that trial again (on its evaluation bed); recording changes
+    nothing in the trial, and a file of another trial or a damaged one is not used."""
+    import imageio.v3 as iio
+
+    from excavrl.pipeline import evaluate as ev
+    from excavrl.pipeline.policies import build_policy
+    from excavrl.policies.render import render_episode, render_states
+
+    spec = {"kind": "baseline", "name": "vertical_downward"}
+    task = ("sand", spec, ev.eval_seeds(1)[0])
+    path = ev.states_file(tmp_path, "sand", "vertical_downward", task)
+    assert ev._trial((*task, str(path))) == ev._trial(task)
+    states = ev.load_states(path, task)
+    assert states is not None and len(states) == 6
+    assert ev.load_states(path, ("sand", spec, task[2] + 1)) is None  # another trial's file
+    render_states("sand", states, str(tmp_path / "recorded.png"), task[2], size=(60, 80), bed_split="evaluation")
+    render_episode("sand", build_policy(spec), str(tmp_path / "simulated.png"), task[2], size=(60, 80),
+                   bed_split="evaluation")
+    assert np.array_equal(iio.imread(tmp_path / "recorded.png"), iio.imread(tmp_path / "simulated.png"))
+    with pytest.raises(ValueError, match="do not fit"):
+        render_states("sand", states[:, :-1], str(tmp_path / "x.png"), task[2], size=(60, 80))
+    path.write_bytes(path.read_bytes()[:100])  # torn
+    assert ev.load_states(path, task) is None
 
 
 def test_another_held_out_terrain_reruns_finetuning_but_not_the_encoders_or_policies(tmp_path, monkeypatch):

@@ -19,9 +19,8 @@ from ..policies.baselines import POLICIES, make_policy
 from ..policies.rollout import run_episode
 from ..report.stats import bootstrap_ci, wilson_ci
 from ..runtime.episode_log import read_log, run_resumable
-from ..runtime.parallel import env_for, run_tasks
+from ..runtime.parallel import env_for, prepare_beds, run_tasks
 from ..runtime.provenance import versions, write_json_atomic
-from ..scene.beds import get_strip
 from ..terrains import get_terrain
 
 FIXED_SEQUENCE_SEED = 12345  # the fixed action sequence of the distribution check
@@ -56,23 +55,6 @@ def sim_key(terrain: str, policy: str) -> str:
     return _physics_key(terrain) + (f"/v{version}" if version is not None else "")
 
 
-def _strip(task) -> int:
-    terrain, strip = task
-    get_strip(get_terrain(terrain), PenetrationConfig(terrain=terrain).scene, strip)
-    return strip
-
-
-def prepare_beds(terrains, workers: int, beds=None) -> None:
-    """Settle (or verify) the strips that hold `beds` (default: every training and
-    evaluation bed) before episodes start using them, one strip per task."""
-    cfg = PenetrationConfig()
-    beds = range(cfg.training_beds + cfg.evaluation_beds) if beds is None else beds
-    strips = sorted({b // cfg.scene.strip_beds for b in beds})
-    tasks = [(t, s) for t in terrains if get_terrain(t).model == "particles" for s in strips]
-    if tasks:
-        run_tasks(_strip, tasks, workers, "settling bed strips")
-
-
 def _task_key(task) -> str:
     terrain, policy, seed, fixed = task
     return f"{terrain}/{policy}/{seed}/{int(fixed)}"
@@ -83,7 +65,7 @@ def _run_resumable(tasks: list, workers: int, json_path: str | None) -> list[dic
     (`runtime.episode_log`: a resumed run runs only what the log lacks for today's physics)."""
     def prepare(todo):
         cfg = PenetrationConfig()
-        prepare_beds(sorted({t[0] for t in todo}), workers, beds={cfg.bed_for_seed(t[2]) for t in todo})
+        prepare_beds({(t[0], cfg.bed_for_seed(t[2])) for t in todo}, workers)
 
     if not json_path:
         prepare(tasks)

@@ -4,7 +4,9 @@ Trial i of a terrain always uses seed EVAL_SEED_BASE + i (the same bed and first
 contact point for every method): comparisons between methods are paired. Trials run on
 the evaluation beds only (`bed_split="evaluation"`): no bed that produced demonstrations
 or fine-tuning episodes is ever evaluated on. What a trial runs is a policy spec
-(`pipeline.policies`).
+(`pipeline.policies`). A trial can also record the simulation states of the frames a
+filmstrip shows (`policies.render`), so the report's pictures are of that trial and
+cost no second simulation.
 """
 
 from __future__ import annotations
@@ -14,7 +16,8 @@ from pathlib import Path
 
 from ..policies.rollout import run_episode
 from ..runtime.episode_log import run_resumable
-from ..runtime.parallel import env_for, run_tasks
+from ..runtime.files import short_hash, write_atomic
+from ..runtime.parallel import env_for, prepare_beds, run_tasks
 from ..runtime.seeds import EVAL_SEED_BASE
 from .policies import build_policy
 
@@ -33,13 +36,57 @@ def trial_metrics(result, agent_dt_s: float) -> dict:
 
 
 def _trial(task: tuple) -> dict:
-    terrain, spec, seed = task
+    """One trial: (terrain, policy spec, seed[, path]); with a path, the trial's filmstrip
+    states are written there (`record_states`)."""
+    terrain, spec, seed = task[:3]
     import torch
 
     torch.set_num_threads(1)  # one worker per core: torch must not oversubscribe
     env = env_for(terrain, bed_split="evaluation")
-    r = run_episode(env, build_policy(spec), seed)
+    if len(task) > 3:
+        from ..policies.render import StateRecorder
+
+        states: list = []
+        r = run_episode(StateRecorder(env), build_policy(spec), seed, frames=states)
+        record_states(task[3], trial_key(task), states)
+    else:
+        r = run_episode(env, build_policy(spec), seed)
     return {"terrain": terrain, **trial_metrics(r, 1.0 / env.unwrapped.config.agent_rate_hz)}
+
+
+def states_file(folder: str | Path, terrain: str, name: str, task: tuple) -> Path:
+    """Where a trial's filmstrip states go: named by its cell and trial key, so a file
+    never stands for another policy's trial."""
+    return Path(folder) / f"{terrain}_{name}_{short_hash(trial_key(task))}.npz"
+
+
+def record_states(path: str | Path, key: str, states: list, n: int = 6) -> Path:
+    """Keep the `n` states a filmstrip of this episode shows (`render.strip_indices`), with the trial's key."""
+    import io
+
+    import numpy as np
+
+    from ..policies.render import strip_indices
+
+    picked = np.stack([states[i] for i in strip_indices(len(states), n)])
+    buf = io.BytesIO()
+    np.savez(buf, states=picked, trial_key=np.array(key))
+    return write_atomic(path, buf.getvalue())
+
+
+def load_states(path: str | Path, task: tuple):
+    """The recorded filmstrip states of this trial, or None (no file, another trial's, or unreadable)."""
+    import zipfile
+
+    import numpy as np
+
+    try:
+        with np.load(path) as z:
+            if str(z["trial_key"]) != trial_key(task):
+                return None
+            return z["states"]
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+        return None
 
 
 def evaluate(terrain: str, spec: dict, seeds: list[int], workers: int, description: str = "evaluate",
@@ -49,7 +96,7 @@ def evaluate(terrain: str, spec: dict, seeds: list[int], workers: int, descripti
 
 
 def evaluate_cells(cells: dict, seeds: list[int], workers: int, description: str = "evaluate",
-                   log: str | Path | None = None, first: int = 0) -> dict:
+                   log: str | Path | None = None, first: int = 0, states: dict | None = None) -> dict:
     """Every trial of many cells in one worker pool: {name: (terrain, spec, train_seed)} -> {name: trials}.
 
     One pool for all: workers stay busy across cells (a pool per cell of 3 trials on 2
@@ -63,19 +110,33 @@ def evaluate_cells(cells: dict, seeds: list[int], workers: int, description: str
     evaluation cut short (or summarized while it runs: `reproduce --summarize`) then has
     every cell with some trials, not some cells complete and others empty. The trials
     and the result do not depend on it.
+
+    `states` ({name: path}): the first seed's trial of each named cell records its
+    filmstrip states at that path (`record_states`). The strips of evaluation beds the
+    trials need are settled first, one per worker (`runtime.parallel.prepare_beds`).
     """
-    tasks = [(terrain, spec, s) for terrain, spec, _ in cells.values() for s in seeds]
+    states = states or {}
+    tasks = [(terrain, spec, s, *((str(states[name]),) if name in states and s == seeds[0] else ()))
+             for name, (terrain, spec, _) in cells.items() for s in seeds]
     if first > 0:  # a stable sort: cell order kept within each pass
         rank = {s: int(i >= first) for i, s in enumerate(seeds)}
         order = sorted(range(len(tasks)), key=lambda i: rank[tasks[i][2]])
     else:
         order = list(range(len(tasks)))
     ordered = [tasks[i] for i in order]
+
+    def settle(todo: list) -> None:
+        from ..envs import PenetrationConfig
+
+        prepare_beds({(t[0], PenetrationConfig(terrain=t[0]).bed_for_seed(t[2], "evaluation")) for t in todo},
+                     workers, start_method="forkserver")
+
     if log is None:
+        settle(ordered)
         done = run_tasks(_trial, ordered, workers, description, start_method="forkserver")
     else:
         rows = run_resumable(_logged_trial, ordered, trial_key, Path(log), lambda row: True, workers, description,
-                             start_method="forkserver")
+                             before=settle, start_method="forkserver")
         done = [{k: v for k, v in row.items() if k != "task_key"} for row in rows]
     trials = [None] * len(tasks)
     for i, trial in zip(order, done, strict=True):
@@ -88,8 +149,9 @@ def evaluate_cells(cells: dict, seeds: list[int], workers: int, description: str
 
 
 def trial_key(task: tuple) -> str:
-    """The key of a logged trial (terrain, policy spec, seed) in an evaluation log."""
-    return json.dumps(task, sort_keys=True)
+    """The key of a logged trial (terrain, policy spec, seed) in an evaluation log (where its
+    filmstrip states go is not part of it)."""
+    return json.dumps(list(task[:3]), sort_keys=True)
 
 
 def _logged_trial(task: tuple) -> dict:

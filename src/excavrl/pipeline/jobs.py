@@ -112,16 +112,25 @@ def finetune_record(job: FinetuneJob) -> dict:
 
 
 def filmstrip_job(task: tuple) -> tuple[str, str, str | None]:
-    """Render one penetration to a filmstrip PNG; (terrain, name, error or None)."""
+    """Render one evaluation trial to a filmstrip PNG: from its recorded states where the
+    evaluation kept them, else by simulating it again; (terrain, name, error or None)."""
     import torch
 
-    from ..policies.render import render_episode
+    from ..policies.render import render_episode, render_states
+    from .evaluate import load_states
     from .policies import build_policy
 
-    terrain, name, spec, path, seed = task
+    terrain, name, spec, path, seed, states_path = task
     torch.set_num_threads(1)  # one worker per core
     try:
-        render_episode(terrain, build_policy(spec), path, seed)
+        states = load_states(states_path, (terrain, spec, seed))
+        try:
+            if states is not None:
+                render_states(terrain, states, path, seed, bed_split="evaluation")
+                return terrain, name, None
+        except ValueError:  # states that do not fit this episode's model: simulate it instead
+            pass
+        render_episode(terrain, build_policy(spec), path, seed, bed_split="evaluation")
     except RuntimeError as exc:
         return terrain, name, str(exc)
     return terrain, name, None

@@ -352,7 +352,7 @@ class Pipeline:
         return np.asarray(z1).tolist(), [str(t) for t in t1], probe, products.get("test_accuracy"), products.get("k")
 
     def evaluate(self) -> dict:
-        from .evaluate import eval_seeds, evaluate_cells
+        from .evaluate import eval_seeds, evaluate_cells, states_file
         from .policies import checkpoint_spec
 
         c = self.cfg
@@ -393,8 +393,13 @@ class Pipeline:
                     for s in c.train_seeds:
                         path = self._ablation_dir(name, terrain if a.kind == "iql" else None, s)
                         runs[(terrain, name, s)] = (terrain, checkpoint_spec(path, z if a.encoders else None), s)
-            trials = evaluate_cells(runs, eval_seeds(c.eval_trials), self.workers, "evaluate (every cell)",
-                                    log=folder / "trials.jsonl", first=FIRST_TRIALS)
+            seeds = eval_seeds(c.eval_trials)
+            # The trials the filmstrips show record their states: the pictures cost no second simulation.
+            states = {(terrain, name, s): states_file(folder / "states", terrain, name, (terrain, spec, seeds[0]))
+                      for terrain, name, spec, s in self._filmstrip_cells()
+                      if runs.get((terrain, name, s), (None, None))[1] == spec}
+            trials = evaluate_cells(runs, seeds, self.workers, "evaluate (every cell)",
+                                    log=folder / "trials.jsonl", first=FIRST_TRIALS, states=states)
             cells: dict = {terrain: {} for terrain in c.training_terrains + c.held_out_terrains}
             for (terrain, method, _), tr in trials.items():  # seeds of one method in order: seed 0's trials first
                 cells[terrain].setdefault(method, []).extend(tr)
@@ -405,36 +410,50 @@ class Pipeline:
 
         return self._stage("evaluate", key, run, intact=("cells.json",))
 
-    def filmstrips(self) -> dict:
-        from .evaluate import eval_seeds
+    def _filmstrip_cells(self) -> list[tuple[str, str, dict, int | None]]:
+        """What the filmstrips show, (terrain, method, policy spec, train seed): on every
+        terrain the plunge and the row's learned policy (the first of these the config
+        evaluates there), each in the first evaluation trial."""
+        from .policies import checkpoint_spec
 
         c = self.cfg
-        key = {"finetune": self.hashes["finetune"], "enabled": c.filmstrips, "methods": c.methods}
+        if not c.filmstrips:
+            return []
+        cells = []
+        for terrain in c.training_terrains + c.held_out_terrains:
+            cells.append((terrain, "vertical_downward", {"kind": "baseline", "name": "vertical_downward"}, None))
+            own = ("iql", "iql_finetuned") if terrain in c.training_terrains else ()
+            learned = next((m for m in (*own, "general_finetuned", "general") if self.wants(m)), None)
+            if learned is not None:
+                seed = c.train_seeds[0]
+                path = self.policy_dir(learned, None if learned == "general" else terrain, seed)
+                cells.append((terrain, learned, checkpoint_spec(path, self.z_demo(terrain)), seed))
+        return cells
+
+    def filmstrips(self) -> dict:
+        from .evaluate import eval_seeds, states_file
+
+        c = self.cfg
+        key = {"finetune": self.hashes["finetune"], "evaluate": self.hashes["evaluate"], "enabled": c.filmstrips,
+               "methods": c.methods}
 
         def run(folder: Path) -> dict:
             strips: dict = {}
             if not c.filmstrips:
                 return {"filmstrips": strips}
             seed = eval_seeds(1)[0]
-            tasks = []
-            for terrain in c.training_terrains + c.held_out_terrains:
-                tasks.append((terrain, "vertical_downward", {"kind": "baseline", "name": "vertical_downward"},
-                              str(folder / f"{terrain}_vertical_downward.png"), seed))
-                # The row's learned policy: the first of these the config evaluates on that terrain.
-                own = ("iql", "iql_finetuned") if terrain in c.training_terrains else ()
-                learned = next((m for m in (*own, "general_finetuned", "general") if self.wants(m)), None)
-                if learned is None:
-                    continue
-                path = self.policy_dir(learned, None if learned == "general" else terrain, c.train_seeds[0])
-                spec = {"kind": "checkpoint", "path": str(path), "z_demo": self.z_demo(terrain)}
-                tasks.append((terrain, learned, spec, str(folder / f"{terrain}_{learned}.png"), seed))
-            # One episode per worker at a time: each renders its strip's frames (policies.render).
+            recorded = self.out / "evaluate" / "states"
+            tasks = [(terrain, name, spec, str(folder / f"{terrain}_{name}.png"), seed,
+                      str(states_file(recorded, terrain, name, (terrain, spec, seed))))
+                     for terrain, name, spec, _ in self._filmstrip_cells()]
+            # Each job renders its strip from the trial's recorded states, or (none recorded)
+            # simulates that trial again (policies.render).
             done = run_tasks(filmstrip_job, tasks, self.workers, "filmstrips", start_method="forkserver")
             errors = [err for _, _, err in done if err]
             if errors:  # no OpenGL here: the report notes the missing pictures
                 self.log(f"  no filmstrips: {errors[0]}")
                 return {"filmstrips": {}, "error": errors[0]}
-            for (terrain, name, _, path, _), _ in zip(tasks, done, strict=True):
+            for (terrain, name, _, path, _, _), _ in zip(tasks, done, strict=True):
                 strips.setdefault(terrain, {})[name] = str(Path(path).relative_to(self.out))
             return {"filmstrips": strips}
 

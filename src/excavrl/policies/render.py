@@ -55,10 +55,38 @@ class StateRecorder:
         return state
 
 
+def render_states(terrain: str, states: np.ndarray, out: str, seed: int, size: tuple[int, int] = (360, 480),
+                  bed_split: str = "training") -> Path:
+    """Write the filmstrip of recorded states (`StateRecorder`; one frame each) of the episode
+    `env.reset(seed=seed)` starts on `bed_split`: the reset builds that episode's model."""
+    import gymnasium as gym
+    import imageio.v3 as iio
+    import mujoco
+
+    import excavrl  # noqa: F401
+
+    from ..runtime.files import write_atomic
+
+    env = gym.make("excavrl/Penetration-v0", terrain=terrain, render_mode="rgb_array", render_size=size,
+                   bed_split=bed_split)
+    try:
+        env.reset(seed=seed)
+        scene = env.unwrapped.scene
+        expected = mujoco.mj_stateSize(scene.model, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        if states.ndim != 2 or states.shape[1] != expected:
+            raise ValueError(f"render_states: states of shape {states.shape} do not fit this episode's model "
+                             f"({expected} values per state): recorded with another terrain, seed or physics.")
+        image = filmstrip_from_states(env, list(states), len(states))
+    finally:
+        env.close()
+    return write_atomic(out, iio.imwrite("<bytes>", image, extension=".png"))
+
+
 def render_episode(terrain: str, policy, out: str, seed: int = 0,
                    size: tuple[int, int] = (360, 480), max_steps: int | None = None,
-                   n_strip: int = 6) -> dict:
-    """Roll out a policy (a name or a policy object) with rendering; write .png (filmstrip), .mp4 or PNGs."""
+                   n_strip: int = 6, bed_split: str = "training") -> dict:
+    """Roll out a policy (a name or a policy object) with rendering on the beds of
+    `bed_split`; write .png (filmstrip), .mp4 or PNGs."""
     import gymnasium as gym
     import imageio.v3 as iio
 
@@ -79,7 +107,7 @@ def render_episode(terrain: str, policy, out: str, seed: int = 0,
                 "Writing MP4 needs imageio-ffmpeg: pip install 'excavrl[video]', "
                 "or give --out a .png file or a folder for PNG frames.") from None
     env = gym.make("excavrl/Penetration-v0", terrain=terrain, render_mode="rgb_array",
-                   render_size=size)
+                   render_size=size, bed_split=bed_split)
     frames: list[np.ndarray] = []
     policy = make_policy(policy) if isinstance(policy, str) else policy
     strip = suffix == ".png"
