@@ -353,6 +353,31 @@ def test_the_ablations_stage_trains_each_variant_for_every_seed(tmp_path, monkey
         dataclasses.replace(cfg, ablations=("no_such",))
 
 
+def test_the_zero_z_demo_ablation_runs_the_general_policys_own_weights_with_z_demo_zero(tmp_path, monkeypatch):
+    import excavrl.pipeline.evaluate as ev
+    from excavrl.pipeline import policies, reproduce
+
+    cfg = dataclasses.replace(preset("tiny"), training_terrains=("sand", "wood_blocks"),
+                              held_out_terrains=("red_mulch",), methods=("general",),
+                              ablations=("general_zero_z_demo",), filmstrips=False)
+    jobs, cells = [], {}
+    monkeypatch.setattr(reproduce, "run_tasks", lambda fn, tasks, *a, **k: jobs.append(list(tasks)) or [])
+    monkeypatch.setattr(ev, "evaluate_cells", lambda runs, *a, **k: cells.update(runs) or {})
+    monkeypatch.setattr(reproduce.Pipeline, "z_demo", lambda self, terrain: [0.5, -0.5])
+    monkeypatch.setattr(policies, "checkpoint_spec", lambda path, z: {"path": str(path), "z_demo": z})
+    pipe = Pipeline(cfg, tmp_path, workers=1, log=lambda m: None)
+    pipe.hashes.update(encoders="e", data="d")
+    pipe._seeds = {}
+    pipe.policies(), pipe.ablations(), pipe.finetune(), pipe.fixed_action(), pipe.evaluate()
+    assert [Path(j.dest).relative_to(tmp_path).parts[1] for j in jobs[0]] == ["general"]
+    assert not any(jobs[1:]), "the ablation trained weights of its own"
+    for terrain in ("sand", "wood_blocks", "red_mulch"):
+        full, ablated = cells[(terrain, "general", 0)][1], cells[(terrain, "general_zero_z_demo", 0)][1]
+        assert ablated["path"] == full["path"] and full["z_demo"] == [0.5, -0.5] and ablated["z_demo"] == [0.0, 0.0]
+    with pytest.raises(ValueError, match="methods must include 'general'"):
+        dataclasses.replace(cfg, methods=("iql",))
+
+
 def test_a_finished_finetuning_job_is_kept_and_a_changed_one_runs_again(tmp_path):
     from excavrl.pipeline.jobs import FinetuneJob, finetune_record, run_finetune_job
     from excavrl.runtime.files import write_json_atomic

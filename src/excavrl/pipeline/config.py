@@ -75,7 +75,10 @@ class ReproduceConfig:
         for name in ("training_terrains", "held_out_terrains", "train_seeds", "ablations", "methods"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
         for name in self.ablations:
-            get_ablation(name)  # unknown names fail here, naming the valid ones
+            a = get_ablation(name)  # unknown names fail here, naming the valid ones
+            if not a.trains and a.kind not in self.methods:
+                raise ValueError(f"ReproduceConfig.ablations: {name!r} runs the {a.kind!r} policy's weights, "
+                                 f"so methods must include {a.kind!r} (methods={list(self.methods)}).")
         for t in self.training_terrains + self.held_out_terrains:
             get_terrain(t)  # unknown ids fail here, naming the valid ones
         if not self.training_terrains:

@@ -245,7 +245,7 @@ class Pipeline:
 
         def run(folder: Path) -> dict:
             jobs = []
-            for name in c.ablations:
+            for name in (n for n in c.ablations if get_ablation(n).trains):
                 terrains = [None] if get_ablation(name).kind == "general" else list(c.training_terrains)
                 jobs += [(name, t, seed) for seed in c.train_seeds for t in terrains]
             run_tasks(run_train_job, [self.train_task(*j) for j in jobs], self.job_workers(),
@@ -391,8 +391,13 @@ class Pipeline:
                     if a.kind == "iql" and terrain not in c.training_terrains:
                         continue
                     for s in c.train_seeds:
-                        path = self._ablation_dir(name, terrain if a.kind == "iql" else None, s)
-                        runs[(terrain, name, s)] = (terrain, checkpoint_spec(path, z if a.encoders else None), s)
+                        if a.trains:
+                            path = self._ablation_dir(name, terrain if a.kind == "iql" else None, s)
+                            z_in = z if a.encoders else None
+                        else:  # the full policy's weights, z_demo set to the prior's mean
+                            path = self.policy_dir(a.kind, terrain if a.kind == "iql" else None, s)
+                            z_in = [0.0] * len(z)
+                        runs[(terrain, name, s)] = (terrain, checkpoint_spec(path, z_in), s)
             seeds = eval_seeds(c.eval_trials)
             # The trials the filmstrips show record their states: the pictures cost no second simulation.
             states = {(terrain, name, s): states_file(folder / "states", terrain, name, (terrain, spec, seeds[0]))
