@@ -75,14 +75,32 @@ def test_a_stage_computed_by_other_code_runs_again_unless_kept(tmp_path, monkeyp
     monkeypatch.setattr(reproduce, "code_version", lambda: other)
     _pipe(tmp_path, log)._stage("demo", {"a": 1}, fn)
     assert len(calls) == 2  # other code: computed again
+    # Kept on request: a stage another code version computed the ordinary way (its code pinned);
+    # a stage first run under the option is recorded without the pin and kept from then on.
     kept = Pipeline(preset("tiny"), tmp_path, workers=1, log=log.append, reuse_other_code=True)
     monkeypatch.setattr(reproduce, "code_version", lambda: mine)
     kept._stage("demo", {"a": 1}, fn)
-    kept._stage("demo", {"a": 1}, fn)  # recorded without the code pin: the first runs, the second keeps it
+    assert len(calls) == 2 and "computed by other code (bbbb)" in log[-1]
+    kept._stage("later", {"demo": kept.hashes["demo"]}, fn)
+    kept._stage("later", {"demo": kept.hashes["demo"]}, fn)
     assert len(calls) == 3 and "computed by other code" not in log[-1]
     monkeypatch.setattr(reproduce, "code_version", lambda: other)
-    kept._stage("demo", {"a": 1}, fn)
+    kept._stage("later", {"demo": kept.hashes["demo"]}, fn)
     assert len(calls) == 3 and "computed by other code (aaaa)" in log[-1]
+    kept._stage("demo", {"a": 2}, fn)  # other inputs: computed again, whatever the option
+    assert len(calls) == 4
+    # A chain computed the ordinary way by other code is kept whole: the later stage's key
+    # carries the earlier one's recorded hash.
+    fresh = tmp_path / "fresh"
+    pinned = Pipeline(preset("tiny"), fresh, workers=1, log=log.append)
+    pinned._stage("demo", {"a": 1}, fn)
+    pinned._stage("later", {"demo": pinned.hashes["demo"]}, fn)
+    assert len(calls) == 6
+    monkeypatch.setattr(reproduce, "code_version", lambda: mine)
+    keep = Pipeline(preset("tiny"), fresh, workers=1, log=log.append, reuse_other_code=True)
+    keep._stage("demo", {"a": 1}, fn)
+    keep._stage("later", {"demo": keep.hashes["demo"]}, fn)
+    assert len(calls) == 6 and "computed by other code (bbbb)" in log[-1]
     two = code_summary({"versions": {}, "stage_code": {"data": mine, "demo": other}})
     assert "2 code versions" in two and "decade with uncommitted changes" in two and "c0ffee" in two
 

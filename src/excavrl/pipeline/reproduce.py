@@ -100,12 +100,16 @@ class Pipeline:
         folder = self.out / name
         record = read_json_record(marker)  # a damaged marker is kept aside: the stage runs again
         if record is not None:
+            theirs = (record.get("code") or {}).get("source_hash")
+            if self.reuse_other_code and record.get("hash") == _hash({"stage": name, **key, "code": theirs}):
+                # These inputs, computed by the code the record names: kept under that record's
+                # hash, which the later stages' keys then carry (so they can be kept too).
+                h = self.hashes[name] = record["hash"]
             if record.get("hash") != h:
                 self.log(f"stage {name}: its inputs changed, running it again")
             elif damaged := self._damaged_outputs(folder, intact):
                 self.log(f"stage {name}: {'; '.join(damaged)}: running it again")
             else:
-                theirs = (record.get("code") or {}).get("source_hash")
                 other = "" if theirs == code["source_hash"] else f", computed by other code ({theirs or 'unrecorded'})"
                 self.log(f"stage {name}: up to date (inputs {h}{other}), skipped")
                 self.records[name] = record
