@@ -14,12 +14,13 @@ from pathlib import Path
 import numpy as np
 
 from ..envs import PenetrationConfig
+from ..envs.beds import prepare_beds
 from ..envs.config import physics_key
 from ..policies.baselines import POLICIES, make_policy
 from ..policies.rollout import run_episode
 from ..report.stats import bootstrap_ci, wilson_ci
 from ..runtime.episode_log import read_log, run_resumable
-from ..runtime.parallel import env_for, prepare_beds, run_tasks
+from ..runtime.parallel import env_for, run_tasks
 from ..runtime.provenance import versions, write_json_atomic
 from ..terrains import get_terrain
 

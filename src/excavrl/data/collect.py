@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..envs.beds import prepare_beds
 from ..envs.config import PenetrationConfig, physics_key
-from ..runtime.parallel import default_workers, env_for, prepare_beds, run_tasks
+from ..runtime.parallel import default_workers, env_for, run_tasks
 from ..runtime.seeds import SCRIPTED_SEED_BASE, SEED_RANGE_WIDTH, TELEOP_SEED_BASE
 from ..terrains import TRAINING_TERRAINS, get_terrain
 from .episodes import DEMO_SOURCES

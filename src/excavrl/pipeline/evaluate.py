@@ -14,10 +14,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ..envs.beds import prepare_beds
 from ..policies.rollout import run_episode
 from ..runtime.episode_log import run_resumable
 from ..runtime.files import short_hash, write_atomic
-from ..runtime.parallel import env_for, prepare_beds, run_tasks
+from ..runtime.parallel import env_for, run_tasks
 from ..runtime.seeds import EVAL_SEED_BASE
 from .policies import build_policy
 
@@ -113,7 +114,7 @@ def evaluate_cells(cells: dict, seeds: list[int], workers: int, description: str
 
     `states` ({name: path}): the first seed's trial of each named cell records its
     filmstrip states at that path (`record_states`). The strips of evaluation beds the
-    trials need are settled first, one per worker (`runtime.parallel.prepare_beds`).
+    trials need are settled first, one per worker (`envs.beds.prepare_beds`).
     """
     states = states or {}
     tasks = [(terrain, spec, s, *((str(states[name]),) if name in states and s == seeds[0] else ()))

@@ -33,40 +33,6 @@ def env_for(terrain: str, bed_split: str = "training"):
     return _ENVS[terrain, bed_split]
 
 
-def _settle_strip(task: tuple) -> int:
-    from ..envs import PenetrationConfig
-    from ..scene.beds import get_strip
-    from ..terrains import get_terrain
-
-    terrain, strip = task
-    get_strip(get_terrain(terrain), PenetrationConfig(terrain=terrain).scene, strip)
-    return strip
-
-
-def prepare_beds(beds: Iterable[tuple[str, int]], workers: int, start_method: str = "fork") -> int:
-    """Settle the uncached strips that hold these (terrain, bed index) pairs, one strip per
-    task, before the episodes that use them start; returns how many were settled.
-
-    Without it, two workers whose first episodes share a strip meet at its lock: one
-    settles it while the other waits, idle (tens of seconds per strip on a particle terrain).
-    """
-    from ..envs import PenetrationConfig
-    from ..scene.beds import strip_path
-    from ..terrains import get_terrain
-
-    todo = set()
-    for terrain, bed in beds:
-        spec = get_terrain(terrain)
-        if spec.model != "particles":
-            continue
-        scene = PenetrationConfig(terrain=terrain).scene
-        strip = bed // scene.strip_beds
-        if not strip_path(spec, scene, strip).exists():
-            todo.add((terrain, strip))
-    run_tasks(_settle_strip, sorted(todo), workers, "settling bed strips", start_method=start_method)
-    return len(todo)
-
-
 def run_tasks(fn: Callable, tasks: Iterable, workers: int, description: str,
               on_result: Callable | None = None, start_method: str = "fork", unordered: bool = False,
               cpus: float = 1, fresh_process: bool = False) -> list:

@@ -1,0 +1,36 @@
+"""Settling the bed strips a batch of episodes needs before the episodes start."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from ..runtime.parallel import run_tasks
+from ..scene.beds import get_strip, strip_path
+from ..terrains import get_terrain
+from .config import PenetrationConfig
+
+
+def _settle_strip(task: tuple) -> int:
+    terrain, strip = task
+    get_strip(get_terrain(terrain), PenetrationConfig(terrain=terrain).scene, strip)
+    return strip
+
+
+def prepare_beds(beds: Iterable[tuple[str, int]], workers: int, start_method: str = "fork") -> int:
+    """Settle the uncached strips that hold these (terrain, bed index) pairs, one strip per
+    task, before the episodes that use them start; returns how many were settled.
+
+    Without it, two workers whose first episodes share a strip meet at its lock: one
+    settles it while the other waits, idle (tens of seconds per strip on a particle terrain).
+    """
+    todo = set()
+    for terrain, bed in beds:
+        spec = get_terrain(terrain)
+        if spec.model != "particles":
+            continue
+        scene = PenetrationConfig(terrain=terrain).scene
+        strip = bed // scene.strip_beds
+        if not strip_path(spec, scene, strip).exists():
+            todo.add((terrain, strip))
+    run_tasks(_settle_strip, sorted(todo), workers, "settling bed strips", start_method=start_method)
+    return len(todo)
