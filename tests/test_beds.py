@@ -122,3 +122,16 @@ def test_rotational_inertia_scale_acts_in_episode_scenes_only_and_keeps_the_bed_
     assert scaled.content_hash() != plain.content_hash()  # but it is other episode physics
     with pytest.raises(ValueError, match="rotational_inertia_scale"):
         dataclasses.replace(plain, rotational_inertia_scale=0.5)
+
+
+def test_prepare_beds_settles_each_uncached_strip_once_and_no_continuum(monkeypatch, tmp_path):
+    from excavrl.envs import beds as eb
+
+    asked = []
+    monkeypatch.setattr(eb, "run_tasks", lambda fn, tasks, *a, **k: asked.append(list(tasks)) or [])
+    monkeypatch.setattr(eb, "strip_path", lambda spec, scene, strip: tmp_path / f"{spec.name}-{strip}.npz")
+    (tmp_path / "wood_blocks-16.npz").write_bytes(b"")  # already cached
+    beds = [("sand", 64), ("wood_blocks", 64), ("wood_blocks", 65), ("wood_blocks", 68), ("wood_blocks", 69),
+            ("marble_chips", 70)]
+    assert eb.prepare_beds(beds, workers=2) == 2  # 4 beds per strip: 64-67 in strip 16, 68-71 in 17
+    assert asked == [[("marble_chips", 17), ("wood_blocks", 17)]]
