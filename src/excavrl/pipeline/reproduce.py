@@ -39,7 +39,7 @@ from ..learning.ablations import get_ablation
 from ..report.tables import METHODS
 from ..runtime.executor import current_executor, record_tasks
 from ..runtime.files import move_aside, read_json_record, short_hash, write_json_atomic
-from ..runtime.parallel import default_workers, run_tasks
+from ..runtime.parallel import default_workers, run_tasks, torch_threads
 from ..runtime.provenance import CPUShare, TreeMemory, code_version, versions
 from .config import ReproduceConfig
 from .jobs import FinetuneJob, TrainJob, episodes_of, filmstrip_job, run_finetune_job, run_train_job
@@ -209,7 +209,11 @@ class Pipeline:
 
         def run(folder: Path) -> dict:
             eps = [ep for t in c.training_terrains for ep in self.episodes(t)]
-            train_encoders(eps, folder, cfg, progress=True)
+            # On `torch_threads` like every training: on two threads the float sums come in
+            # no fixed order, and two runs of one config gave encoders that differed in the
+            # last digits, and a verdict with them (docs/report.md, "The quick preset").
+            with torch_threads(c.torch_threads):
+                train_encoders(eps, folder, cfg, progress=True)
             return {"path": str(folder / "encoders")}
 
         return self._stage("encoders", key, run, intact=("encoders", "diagnostics.json"))
