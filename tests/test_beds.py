@@ -131,7 +131,8 @@ def test_prepare_beds_settles_each_uncached_strip_once_and_no_continuum(monkeypa
     monkeypatch.setattr(eb, "run_tasks", lambda fn, tasks, *a, **k: asked.append(list(tasks)) or [])
     monkeypatch.setattr(eb, "strip_path", lambda spec, scene, strip: tmp_path / f"{spec.name}-{strip}.npz")
     (tmp_path / "wood_blocks-16.npz").write_bytes(b"")  # already cached
-    beds = [("sand", 64), ("wood_blocks", 64), ("wood_blocks", 65), ("wood_blocks", 68), ("wood_blocks", 69),
-            ("marble_chips", 70)]
-    assert eb.prepare_beds(beds, workers=2) == 2  # 4 beds per strip: 64-67 in strip 16, 68-71 in 17
+    # Seeds 0-3 reset onto evaluation beds 64-67 (strip 16), seeds 4-7 onto 68-71 (strip 17).
+    episodes = [("sand", 0), ("wood_blocks", 0), ("wood_blocks", 1), ("wood_blocks", 4), ("wood_blocks", 5),
+                ("marble_chips", 6)]
+    assert eb.prepare_beds(episodes, workers=2, split="evaluation") == 2
     assert asked == [[("marble_chips", 17), ("wood_blocks", 17)]]

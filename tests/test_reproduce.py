@@ -260,15 +260,13 @@ def test_evaluate_cells_returns_each_cells_trials_in_seed_order(monkeypatch):
 
     settled = []
     monkeypatch.setattr(ev, "_trial", fake_trial)
-    monkeypatch.setattr(ev, "prepare_beds", lambda beds, workers, **k: settled.extend(sorted(beds)))
+    monkeypatch.setattr(ev, "prepare_beds",
+                        lambda episodes, workers, split, **k: settled.append((sorted(episodes), split)))
     cells = {("sand", "a", 0): ("sand", {"name": "a"}, 0), ("wood_blocks", "b", 1): ("wood_blocks", {"name": "b"}, 1)}
     out = ev.evaluate_cells(cells, [7, 8, 9], workers=1)
     assert len(ran) == 6  # one queue for every trial of every cell
-    # Before any trial, the beds of every trial are asked for: the evaluation beds of their seeds.
-    from excavrl.envs import PenetrationConfig
-
-    beds = [PenetrationConfig().bed_for_seed(s, "evaluation") for s in (7, 8, 9)]
-    assert settled == sorted((t, b) for t in ("sand", "wood_blocks") for b in beds)
+    # Before any trial, the beds of every trial are asked for, on the evaluation split.
+    assert settled == [(sorted((t, s) for t in ("sand", "wood_blocks") for s in (7, 8, 9)), "evaluation")]
     assert [t["seed"] for t in out[("sand", "a", 0)]] == [7, 8, 9]
     assert {t["policy"] for t in out[("wood_blocks", "b", 1)]} == {"b"}
     assert {t["train_seed"] for t in out[("wood_blocks", "b", 1)]} == {1}

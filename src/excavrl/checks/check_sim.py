@@ -65,8 +65,7 @@ def _run_resumable(tasks: list, workers: int, json_path: str | None) -> list[dic
     """Run the episodes, appending each finished one to `<json>.episodes.jsonl`
     (`runtime.episode_log`: a resumed run runs only what the log lacks for today's physics)."""
     def prepare(todo):
-        cfg = PenetrationConfig()
-        prepare_beds({(t[0], cfg.bed_for_seed(t[2])) for t in todo}, workers)
+        prepare_beds({(t[0], t[2]) for t in todo}, workers)
 
     if not json_path:
         prepare(tasks)

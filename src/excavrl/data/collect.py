@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..envs.beds import prepare_beds
-from ..envs.config import PenetrationConfig, physics_key
+from ..envs.config import physics_key
 from ..runtime.parallel import default_workers, env_for, run_tasks
 from ..runtime.seeds import SCRIPTED_SEED_BASE, SEED_RANGE_WIDTH, TELEOP_SEED_BASE
 from ..terrains import TRAINING_TERRAINS, get_terrain
@@ -211,9 +211,8 @@ def collect(requests: list[CollectionRequest], data_dir=None, workers: int | Non
         tasks += [(req.terrain, req.source, s, str(Path(dd.root).resolve())) for s in req.seeds() if s not in have]
     # Longest terrains first keeps both workers busy to the end.
     tasks.sort(key=lambda t: get_terrain(t[0]).model == "rft")
-    if tasks:  # the strips first, one per worker: workers never wait on each other's settling
-        cfg = PenetrationConfig()
-        prepare_beds({(t[0], cfg.bed_for_seed(t[2])) for t in tasks}, workers)
+    # The strips first, one per worker: workers never wait on each other's settling.
+    prepare_beds({(t[0], t[2]) for t in tasks}, workers)
     results = run_tasks(_collect_one, tasks, workers, "collect") if tasks else []
     ids: list[str] = []  # each affected dataset once: narrowest first, the training set last
     for req in requests:

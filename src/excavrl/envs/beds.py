@@ -16,21 +16,22 @@ def _settle_strip(task: tuple) -> int:
     return strip
 
 
-def prepare_beds(beds: Iterable[tuple[str, int]], workers: int, start_method: str = "fork") -> int:
-    """Settle the uncached strips that hold these (terrain, bed index) pairs, one strip per
-    task, before the episodes that use them start; returns how many were settled.
+def prepare_beds(episodes: Iterable[tuple[str, int]], workers: int, split: str = "training",
+                 start_method: str = "fork") -> int:
+    """Settle the uncached strips that the (terrain, seed) episodes on `split` reset onto, one
+    strip per task, before the episodes start; returns how many were settled.
 
     Without it, two workers whose first episodes share a strip meet at its lock: one
     settles it while the other waits, idle (tens of seconds per strip on a particle terrain).
     """
     todo = set()
-    for terrain, bed in beds:
+    for terrain, seed in episodes:
         spec = get_terrain(terrain)
         if spec.model != "particles":
             continue
-        scene = PenetrationConfig(terrain=terrain).scene
-        strip = bed // scene.strip_beds
-        if not strip_path(spec, scene, strip).exists():
+        cfg = PenetrationConfig(terrain=terrain)
+        strip = cfg.bed_for_seed(seed, split) // cfg.scene.strip_beds
+        if not strip_path(spec, cfg.scene, strip).exists():
             todo.add((terrain, strip))
     run_tasks(_settle_strip, sorted(todo), workers, "settling bed strips", start_method=start_method)
     return len(todo)

@@ -127,10 +127,7 @@ def evaluate_cells(cells: dict, seeds: list[int], workers: int, description: str
     ordered = [tasks[i] for i in order]
 
     def settle(todo: list) -> None:
-        from ..envs import PenetrationConfig
-
-        prepare_beds({(t[0], PenetrationConfig(terrain=t[0]).bed_for_seed(t[2], "evaluation")) for t in todo},
-                     workers, start_method="forkserver")
+        prepare_beds({(t[0], t[2]) for t in todo}, workers, "evaluation", start_method="forkserver")
 
     if log is None:
         settle(ordered)
