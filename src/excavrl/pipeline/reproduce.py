@@ -408,9 +408,8 @@ class Pipeline:
                         runs[(terrain, name, s)] = (terrain, checkpoint_spec(path, z_in), s)
             seeds = eval_seeds(c.eval_trials)
             # The trials the filmstrips show record their states: the pictures cost no second simulation.
-            states = {(terrain, name, s): states_file(folder / "states", terrain, name, (terrain, spec, seeds[0]))
-                      for terrain, name, spec, s in self._filmstrip_cells()
-                      if runs.get((terrain, name, s), (None, None))[1] == spec}
+            films = [k for k in self._filmstrip_cells() if k in runs]
+            states = {k: states_file(folder / "states", k[0], k[1], (k[0], runs[k][1], seeds[0])) for k in films}
             trials = evaluate_cells(runs, seeds, self.workers, "evaluate (every cell)",
                                     log=folder / "trials.jsonl", first=FIRST_TRIALS, states=states)
             cells: dict = {terrain: {} for terrain in c.training_terrains + c.held_out_terrains}
@@ -419,32 +418,29 @@ class Pipeline:
             order = [*METHODS, *c.ablations]
             cells = {t: dict(sorted(row.items(), key=lambda kv: order.index(kv[0]))) for t, row in cells.items()}
             write_json_atomic(folder / "cells.json", cells)
-            return {"cells": str(folder / "cells.json")}
+            return {"cells": str(folder / "cells.json"),
+                    "filmstrips": [[k[0], k[1], runs[k][1], str(states[k])] for k in films]}
 
         return self._stage("evaluate", key, run, intact=("cells.json",))
 
-    def _filmstrip_cells(self) -> list[tuple[str, str, dict, int | None]]:
-        """What the filmstrips show, (terrain, method, policy spec, train seed): on every
-        terrain the plunge and the row's learned policy (the first of these the config
-        evaluates there), each in the first evaluation trial."""
-        from .policies import checkpoint_spec
-
+    def _filmstrip_cells(self) -> list[tuple[str, str, int | None]]:
+        """The cells the filmstrips show, (terrain, method, train seed): on every terrain the
+        plunge and the row's learned policy (the first of these the config evaluates there),
+        each in its first evaluation trial."""
         c = self.cfg
         if not c.filmstrips:
             return []
         cells = []
         for terrain in c.training_terrains + c.held_out_terrains:
-            cells.append((terrain, "vertical_downward", {"kind": "baseline", "name": "vertical_downward"}, None))
+            cells.append((terrain, "vertical_downward", None))
             own = ("iql", "iql_finetuned") if terrain in c.training_terrains else ()
             learned = next((m for m in (*own, "general_finetuned", "general") if self.wants(m)), None)
             if learned is not None:
-                seed = c.train_seeds[0]
-                path = self.policy_dir(learned, None if learned == "general" else terrain, seed)
-                cells.append((terrain, learned, checkpoint_spec(path, self.z_demo(terrain)), seed))
+                cells.append((terrain, learned, c.train_seeds[0]))
         return cells
 
     def filmstrips(self) -> dict:
-        from .evaluate import eval_seeds, states_file
+        from .evaluate import eval_seeds
 
         c = self.cfg
         key = {"finetune": self.hashes["finetune"], "evaluate": self.hashes["evaluate"], "enabled": c.filmstrips,
@@ -455,10 +451,10 @@ class Pipeline:
             if not c.filmstrips:
                 return {"filmstrips": strips}
             seed = eval_seeds(1)[0]
-            recorded = self.out / "evaluate" / "states"
-            tasks = [(terrain, name, spec, str(folder / f"{terrain}_{name}.png"), seed,
-                      str(states_file(recorded, terrain, name, (terrain, spec, seed))))
-                     for terrain, name, spec, _ in self._filmstrip_cells()]
+            # The cells the evaluation recorded: their policy specs and where their states are.
+            recorded = self.records["evaluate"]["outputs"].get("filmstrips", [])
+            tasks = [(terrain, name, spec, str(folder / f"{terrain}_{name}.png"), seed, states)
+                     for terrain, name, spec, states in recorded]
             # Each job renders its strip from the trial's recorded states, or (none recorded)
             # simulates that trial again (policies.render).
             done = run_tasks(filmstrip_job, tasks, self.workers, "filmstrips", start_method="forkserver")
