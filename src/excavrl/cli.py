@@ -20,6 +20,7 @@ from .data.episodes import DEMO_SOURCES
 from .pipeline import commands
 from .pipeline.config import preset_names
 from .policies.baselines import POLICIES
+from .policies.render import STRIP_FRAMES
 from .runtime.executor import EXECUTORS
 
 
@@ -173,7 +174,7 @@ def render(
     terrain: OneTerrain = "marble_chips", policy: Policy = PolicyName.scripted,
     out: Annotated[str, _opt(".png filmstrip, .mp4 video, or a folder of PNGs.")] = "penetration.png",
     seed: Seed = 0, steps: Annotated[int, _opt("Stop after this many agent steps (0: whole episode).")] = 0,
-    frames: Annotated[int, _opt("Frames in a .png filmstrip.")] = 6,
+    frames: Annotated[int, _opt("Frames in a .png filmstrip.")] = STRIP_FRAMES,
 ) -> None:
     """Render one penetration."""
     with _errors():

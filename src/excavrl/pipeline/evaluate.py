@@ -61,15 +61,15 @@ def states_file(folder: str | Path, terrain: str, name: str, task: tuple) -> Pat
     return Path(folder) / f"{terrain}_{name}_{short_hash(trial_key(task))}.npz"
 
 
-def record_states(path: str | Path, key: str, states: list, n: int = 6) -> Path:
-    """Keep the `n` states a filmstrip of this episode shows (`render.strip_indices`), with the trial's key."""
+def record_states(path: str | Path, key: str, states: list) -> Path:
+    """Keep the states a filmstrip of this episode shows (`render.strip_indices`), with the trial's key."""
     import io
 
     import numpy as np
 
     from ..policies.render import strip_indices
 
-    picked = np.stack([states[i] for i in strip_indices(len(states), n)])
+    picked = np.stack([states[i] for i in strip_indices(len(states))])
     buf = io.BytesIO()
     np.savez(buf, states=picked, trial_key=np.array(key))
     return write_atomic(path, buf.getvalue())

@@ -6,18 +6,20 @@ from pathlib import Path
 
 import numpy as np
 
+STRIP_FRAMES = 6  # frames a filmstrip shows: the first, the last and four evenly between
 
-def filmstrip(frames: list[np.ndarray], n: int = 6) -> np.ndarray:
+
+def filmstrip(frames: list[np.ndarray], n: int = STRIP_FRAMES) -> np.ndarray:
     """n evenly spaced frames side by side in one image."""
     return np.concatenate([frames[i] for i in strip_indices(len(frames), n)], axis=1)
 
 
-def strip_indices(n_frames: int, n: int = 6) -> np.ndarray:
+def strip_indices(n_frames: int, n: int = STRIP_FRAMES) -> np.ndarray:
     """The frames a filmstrip of `n` shows out of `n_frames`: evenly spaced, first and last included."""
     return np.linspace(0, n_frames - 1, min(n, n_frames)).round().astype(int)
 
 
-def filmstrip_from_states(env, states: list[np.ndarray], n: int = 6) -> np.ndarray:
+def filmstrip_from_states(env, states: list[np.ndarray], n: int = STRIP_FRAMES) -> np.ndarray:
     """The filmstrip of an episode from its recorded simulation states (`StateRecorder`):
     only the frames it shows are rendered (rendering, not simulating, is most of a
     filmstrip's cost on a software OpenGL). Each frame shows its state's own kinematics;
@@ -84,7 +86,7 @@ def render_states(terrain: str, states: np.ndarray, out: str, seed: int, size: t
 
 def render_episode(terrain: str, policy, out: str, seed: int = 0,
                    size: tuple[int, int] = (360, 480), max_steps: int | None = None,
-                   n_strip: int = 6, bed_split: str = "training") -> dict:
+                   n_strip: int = STRIP_FRAMES, bed_split: str = "training") -> dict:
     """Roll out a policy (a name or a policy object) with rendering on the beds of
     `bed_split`; write .png (filmstrip), .mp4 or PNGs."""
     import gymnasium as gym
