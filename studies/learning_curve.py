@@ -140,7 +140,6 @@ def figure(rows: list[dict], path: Path) -> None:
                          for i in (0, 1))
             line = ax.errorbar(x, y, yerr=[y - low, high - y], marker="o", capsize=4,
                                label=f"{method} (IQM, 95% CI)")[0]
-            ax.fill_between(x, low, high, color=line.get_color(), alpha=0.15, linewidth=0)
             for i, seed in enumerate(sorted({s for r in mine for s in r["seed_means"]})):
                 ax.plot(x, [r["seed_means"].get(seed, np.nan) for r in mine], color=line.get_color(),
                         linewidth=0.7, alpha=0.6, marker=".", label="one training seed's mean" if i == 0 else None)
