@@ -161,6 +161,9 @@ def main() -> None:
     ap.add_argument("--ablations", help="comma list of ablations trained and evaluated beside IQL at every count "
                                         "(e.g. iql_no_encoders; default: none)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--reuse-other-code", action="store_true",
+                    help="keep stages computed by another code version (reproduce's option): the counts then "
+                         "share the first count's encoders even after the code changed")
     ap.add_argument("--out", default=str(Path(__file__).with_suffix("")))
     args = ap.parse_args()
     counts = SCALES[args.scale][2]
@@ -183,7 +186,8 @@ def main() -> None:
         if run != first:
             share_stages(first, run)
         print(f"learning curve: {n} updates in {run}", flush=True)
-        Pipeline(configs[n], run, args.workers, log=lambda m: print(f"  {m}", flush=True)).run()
+        Pipeline(configs[n], run, args.workers, log=lambda m: print(f"  {m}", flush=True),
+                 reuse_other_code=args.reuse_other_code).run()
         results[n] = json.loads((run / "results.json").read_text())
         rows = curve_rows(results, methods)
         write_json_atomic(out / "learning_curve.json",
