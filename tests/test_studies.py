@@ -17,6 +17,7 @@ EXPECT = {
     "learning_curve": (["--workers", "1"], "rows", {"terrain", "method", "iql_steps", "return_iqm", "seed_means"}),
     "scripted_variants": (["--workers", "1"], "cells", {"terrain", "variant", "success", "jam",
                                                         "difference_to_today"}),
+    "demo_information": ([], "cells", {"split", "linear_raw", "mlp_raw", "lstm_supervised", "raw_mean_of_k"}),
     "zdemo_target": ([], "cells", {"variant", "single_demo_probe", "raw_statistics_probe", "products_probe"}),
 }
 
