@@ -4,6 +4,7 @@ import csv
 import dataclasses
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -501,3 +502,30 @@ def test_summarize_evaluation_places_logged_trials_in_their_cells_while_a_run_ev
     assert json.loads((tmp_path / "evaluation_summary.json").read_text())["trials"] == 4
     with pytest.raises(ValueError, match="no reproduction's config.json"):
         summarize_evaluation(tmp_path / "evaluate")
+
+
+def test_evaluation_beds_settle_in_the_background_only_with_a_free_core(tmp_path, monkeypatch):
+    from excavrl.pipeline import reproduce as rp
+    from excavrl.pipeline.evaluate import eval_seeds
+
+    asked, started = [], []
+
+    class FakeProcess:
+        def __init__(self, target, args, daemon):
+            started.append((target, args, daemon))
+
+        def start(self):
+            pass
+
+    monkeypatch.setattr(rp, "uncached_strips", lambda eps, split: asked.append((sorted(eps), split)) or [("wood", 3)])
+    monkeypatch.setattr(rp.multiprocessing, "get_context", lambda method: SimpleNamespace(Process=FakeProcess))
+    cfg = dataclasses.replace(preset("tiny"), training_terrains=["sand", "wood_blocks"],
+                              held_out_terrains=["fragmented_rocks"], eval_trials=2)
+    assert Pipeline(cfg, tmp_path, workers=1, log=lambda m: None)._settle_evaluation_beds_meanwhile() is None
+    assert asked == [] and started == []  # one worker: no second core to use
+    assert Pipeline(cfg, tmp_path, workers=2, log=lambda m: None)._settle_evaluation_beds_meanwhile() is not None
+    want = sorted((t, s) for t in ("sand", "wood_blocks", "fragmented_rocks") for s in eval_seeds(2))
+    assert asked == [(want, "evaluation")]  # every evaluated terrain's trials, on evaluation beds
+    assert started == [(rp.settle_strips, ([("wood", 3)],), True)]
+    monkeypatch.setattr(rp, "uncached_strips", lambda eps, split: [])
+    assert Pipeline(cfg, tmp_path, workers=2, log=lambda m: None)._settle_evaluation_beds_meanwhile() is None

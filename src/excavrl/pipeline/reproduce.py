@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -35,6 +36,7 @@ import numpy as np
 
 from ..data.episodes import DEMO_SOURCES
 from ..envs import PenetrationConfig
+from ..envs.beds import settle_strips, uncached_strips
 from ..learning.ablations import get_ablation
 from ..report.tables import METHODS
 from ..runtime.executor import current_executor, record_tasks
@@ -515,10 +517,16 @@ class Pipeline:
         t0 = time.perf_counter()
         self.data()
         self.fixed_action()
+        beds = self._settle_evaluation_beds_meanwhile()
         self.encoders()
         self.policies()
         self.ablations()
         self.finetune()
+        if beds is not None:
+            beds.join()
+            if beds.exitcode:
+                self.log(f"settling the evaluation beds in the background failed (exit code {beds.exitcode}); "
+                         "the evaluate stage settles them itself")
         self.evaluate()
         films = self.filmstrips()["outputs"]
         self.wall["total_before_report"] = time.perf_counter() - t0
@@ -530,6 +538,26 @@ class Pipeline:
                           {"wall_s": time.perf_counter() - t_report, "workers": self.workers, "resumed": False,
                            "maps": []})
         return rep
+
+    def _settle_evaluation_beds_meanwhile(self) -> multiprocessing.Process | None:
+        """Start settling the uncached evaluation bed strips in a background process: the
+        encoders train on one thread, so with two or more workers a core is free until the
+        policies train, and the evaluate stage would otherwise settle them first (51 s of the
+        quick preset's evaluation). Only on the local executor, whose workers share this
+        machine's bed cache."""
+        from .evaluate import eval_seeds
+
+        c = self.cfg
+        if self.workers < 2 or current_executor().name != "local":
+            return None
+        terrains = c.training_terrains + c.held_out_terrains
+        todo = uncached_strips([(t, s) for t in terrains for s in eval_seeds(c.eval_trials)], "evaluation")
+        if not todo:
+            return None
+        proc = multiprocessing.get_context("forkserver").Process(target=settle_strips, args=(todo,), daemon=True)
+        proc.start()
+        self.log(f"settling {len(todo)} evaluation bed strip(s) in the background")
+        return proc
 
     def _refuse_another_preset(self) -> None:
         """Refuse a run folder of another preset rather than clear its stages: a mistyped --out
