@@ -13,7 +13,11 @@ how the bucket moves under an action stay together. The variant `scaled_delta` d
 every channel counts alike. The variant `no_context` decodes the same from z_demo and a_t
 alone (zeros for c_t): the context then cannot stand in for the terrain.
 
-Both variants train the demo VAE alone, with EncoderConfig's values (LSTM 128, z 5, KL
+`--readout mean` puts the encoder's Gaussian head on the mean of its LSTM outputs over the
+demo instead of the last output (any variant), and every cell also scores the probe on K =
+10 posterior means averaged alike (`mean_of_k_probe`) beside their product.
+
+The variants train the demo VAE alone, with EncoderConfig's values (LSTM 128, z 5, KL
 0.1 after a 500-step warm-up, Adam 1e-3, 32 context sets of K ~ U{1..10}), on the same
 demos, batches and seed, and are scored by the diagnostics the encoders stage writes
 (`excavrl.learning.diagnostics`): the held-out linear probe on single-demo z_demo, the
@@ -40,6 +44,8 @@ from excavrl.data.store import staged_episodes
 from excavrl.learning import EncoderConfig
 from excavrl.learning.diagnostics import demo_statistics, linear_probe, product_probe
 from excavrl.learning.encoders import (
+    LOGVAR_MAX,
+    LOGVAR_MIN,
     DemoPool,
     DemoVAE,
     PaddedEpisodes,
@@ -54,6 +60,21 @@ from excavrl.terrains import TRAINING_TERRAINS
 
 VARIANTS = ("next", "scaled_delta", "no_context")
 SCALES = {"tiny": (("soft", "hard"), 6, 5), "full": (TRAINING_TERRAINS, None, 2000)}  # terrains, demos, steps
+
+
+READOUTS = ("last", "mean")
+
+
+class MeanReadoutDemoVAE(DemoVAE):
+    """The demo VAE with its Gaussian head on the mean of the LSTM's outputs over the demo's
+    contexts instead of the output at its last one: a summary every step counts in alike,
+    as in the raw per-channel statistics the probe bar compares against."""
+
+    def posterior(self, c: torch.Tensor, lengths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out, _ = self.lstm(c)
+        real = (torch.arange(c.shape[1])[None] <= lengths[:, None]).float().unsqueeze(-1)  # contexts 0..T
+        mu, logvar = self.head((out * real).sum(1) / (lengths[:, None] + 1).float()).chunk(2, dim=-1)
+        return mu, logvar.clamp(LOGVAR_MIN, LOGVAR_MAX)
 
 
 def delta_scale(demos: PaddedEpisodes) -> torch.Tensor:
@@ -77,13 +98,14 @@ def scaled_delta_loss(vae: DemoVAE, demos: PaddedEpisodes, sets, kl_weight: floa
     return err.sum(1).mean() + kl_weight * gaussian_kl(mu, logvar).mean()
 
 
-def train_and_score(variant: str, episodes: list, steps: int, seed: int = 0, kl_weight: float | None = None) -> dict:
+def train_and_score(variant: str, episodes: list, steps: int, seed: int = 0, kl_weight: float | None = None,
+                    readout: str = "last") -> dict:
     cfg = EncoderConfig(steps=steps, seed=seed, **({} if kl_weight is None else {"kl_weight": kl_weight}))
     norm = Normalizer.fit(np.concatenate([ep.observations for ep in episodes]), OBS_NAMES)
     pool = DemoPool(episodes, cfg.demo_sources)
     demos = PaddedEpisodes.build(pool.episodes, norm)
     scale = delta_scale(demos)
-    vae = DemoVAE(cfg, torch.Generator().manual_seed(seed))
+    vae = (MeanReadoutDemoVAE if readout == "mean" else DemoVAE)(cfg, torch.Generator().manual_seed(seed))
     opt = torch.optim.Adam(vae.parameters(), lr=cfg.lr)
     rng, gen = np.random.default_rng(seed), torch.Generator().manual_seed(seed)
     t0 = time.process_time()
@@ -105,11 +127,16 @@ def train_and_score(variant: str, episodes: list, steps: int, seed: int = 0, kl_
     single = linear_probe(mu.numpy(), labels, seed=seed)
     raw = linear_probe(stats, labels, seed=seed)
     products = product_probe(mu, logvar, labels, cfg.max_demos, seed=seed)
+    # the same K demos' posterior means averaged alike (a product of equal variances): is the
+    # product's precision weighting what holds it below the raw statistics' average of 10?
+    means = product_probe(mu, torch.zeros_like(logvar), labels, cfg.max_demos, seed=seed)
     acc = (single or {}).get("test_accuracy")
     raw_acc = (raw or {}).get("test_accuracy")
     prod_acc = (products or {}).get("test_accuracy")
-    return {"variant": variant, "kl_weight": cfg.kl_weight, "steps": steps, "cpu_s": time.process_time() - t0,
+    return {"variant": variant, "readout": readout, "kl_weight": cfg.kl_weight, "steps": steps,
+            "cpu_s": time.process_time() - t0,
             "single_demo_probe": acc, "raw_statistics_probe": raw_acc, "products_probe": prod_acc,
+            "mean_of_k_probe": (means or {}).get("test_accuracy"),
             "products_k": cfg.max_demos, "delta_scale": [float(s) for s in scale],
             "meets_bar": None if None in (acc, raw_acc, prod_acc) else bool(acc >= raw_acc + 0.1 and prod_acc >= 0.95),
             "final_kl_per_demo": float(gaussian_kl(mu, logvar).mean())}
@@ -121,6 +148,9 @@ def main() -> None:
     ap.add_argument("--data-dir", help="a data folder whose staging holds the demos (full; tiny simulates its own)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {', '.join(VARIANTS)}")
     ap.add_argument("--kl-weight", type=float, help="the final KL weight (default: EncoderConfig's)")
+    ap.add_argument("--readout", choices=READOUTS, default="last",
+                    help="where the demo encoder's head reads the LSTM: its last output (the product's) or "
+                         "the mean of its outputs over the demo")
     ap.add_argument("--threads", type=int, default=2, help="torch threads (the result depends on it slightly)")
     ap.add_argument("--out", default=str(Path(__file__).with_suffix("")))
     args = ap.parse_args()
@@ -139,10 +169,12 @@ def main() -> None:
         ap.error(f"{args.data_dir}: no staged scripted demos of {', '.join(terrains)}")
     cells = []
     for v in variants:
-        cells.append(train_and_score(v, episodes, steps, kl_weight=args.kl_weight))
+        cells.append(train_and_score(v, episodes, steps, kl_weight=args.kl_weight, readout=args.readout))
         print(cells[-1], flush=True)
     out = Path(args.out)
-    name = "zdemo_target.json" if args.kl_weight is None else f"zdemo_target-kl{args.kl_weight:g}.json"
+    name = "zdemo_target" + ("" if args.kl_weight is None else f"-kl{args.kl_weight:g}") + \
+        ("" if args.readout == "last" else f"-{args.readout}-readout")
+    name += ".json"
     write_json_atomic(out / name, {"scale": args.scale, "data_dir": str(args.data_dir),
                                                   "terrains": list(terrains), "n_demos": len(episodes),
                                                   "cells": cells})
