@@ -13,9 +13,10 @@ how the bucket moves under an action stay together. The variant `scaled_delta` d
 every channel counts alike. The variant `no_context` decodes the same from z_demo and a_t
 alone (zeros for c_t): the context then cannot stand in for the terrain.
 
-`--readout mean` puts the encoder's Gaussian head on the mean of its LSTM outputs over the
-demo instead of the last output (any variant), and every cell also scores the probe on K =
-10 posterior means averaged alike (`mean_of_k_probe`) beside their product.
+`--z-demo-dim N` sets the latent's size; `--readout mean` puts the encoder's Gaussian head
+on the mean of its LSTM outputs over the demo instead of the last output (any variant), and
+every cell also scores the probe on K = 10 posterior means averaged alike
+(`mean_of_k_probe`) beside their product.
 
 The variants train the demo VAE alone, with EncoderConfig's values (LSTM 128, z 5, KL
 0.1 after a 500-step warm-up, Adam 1e-3, 32 context sets of K ~ U{1..10}), on the same
@@ -99,8 +100,9 @@ def scaled_delta_loss(vae: DemoVAE, demos: PaddedEpisodes, sets, kl_weight: floa
 
 
 def train_and_score(variant: str, episodes: list, steps: int, seed: int = 0, kl_weight: float | None = None,
-                    readout: str = "last") -> dict:
-    cfg = EncoderConfig(steps=steps, seed=seed, **({} if kl_weight is None else {"kl_weight": kl_weight}))
+                    readout: str = "last", z_demo_dim: int | None = None) -> dict:
+    cfg = EncoderConfig(steps=steps, seed=seed, **({} if kl_weight is None else {"kl_weight": kl_weight}),
+                        **({} if z_demo_dim is None else {"z_demo_dim": z_demo_dim}))
     norm = Normalizer.fit(np.concatenate([ep.observations for ep in episodes]), OBS_NAMES)
     pool = DemoPool(episodes, cfg.demo_sources)
     demos = PaddedEpisodes.build(pool.episodes, norm)
@@ -133,7 +135,8 @@ def train_and_score(variant: str, episodes: list, steps: int, seed: int = 0, kl_
     acc = (single or {}).get("test_accuracy")
     raw_acc = (raw or {}).get("test_accuracy")
     prod_acc = (products or {}).get("test_accuracy")
-    return {"variant": variant, "readout": readout, "kl_weight": cfg.kl_weight, "steps": steps,
+    return {"variant": variant, "readout": readout, "z_demo_dim": cfg.z_demo_dim, "kl_weight": cfg.kl_weight,
+            "steps": steps,
             "cpu_s": time.process_time() - t0,
             "single_demo_probe": acc, "raw_statistics_probe": raw_acc, "products_probe": prod_acc,
             "mean_of_k_probe": (means or {}).get("test_accuracy"),
@@ -148,6 +151,7 @@ def main() -> None:
     ap.add_argument("--data-dir", help="a data folder whose staging holds the demos (full; tiny simulates its own)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {', '.join(VARIANTS)}")
     ap.add_argument("--kl-weight", type=float, help="the final KL weight (default: EncoderConfig's)")
+    ap.add_argument("--z-demo-dim", type=int, help="the size of z_demo (default: EncoderConfig's)")
     ap.add_argument("--readout", choices=READOUTS, default="last",
                     help="where the demo encoder's head reads the LSTM: its last output (the product's) or "
                          "the mean of its outputs over the demo")
@@ -169,11 +173,13 @@ def main() -> None:
         ap.error(f"{args.data_dir}: no staged scripted demos of {', '.join(terrains)}")
     cells = []
     for v in variants:
-        cells.append(train_and_score(v, episodes, steps, kl_weight=args.kl_weight, readout=args.readout))
+        cells.append(train_and_score(v, episodes, steps, kl_weight=args.kl_weight, readout=args.readout,
+                                     z_demo_dim=args.z_demo_dim))
         print(cells[-1], flush=True)
     out = Path(args.out)
     name = "zdemo_target" + ("" if args.kl_weight is None else f"-kl{args.kl_weight:g}") + \
-        ("" if args.readout == "last" else f"-{args.readout}-readout")
+        ("" if args.readout == "last" else f"-{args.readout}-readout") + \
+        ("" if args.z_demo_dim is None else f"-z{args.z_demo_dim}")
     name += ".json"
     write_json_atomic(out / name, {"scale": args.scale, "data_dir": str(args.data_dir),
                                                   "terrains": list(terrains), "n_demos": len(episodes),
