@@ -135,9 +135,8 @@ def train_and_score(variant: str, episodes: list, steps: int, seed: int = 0, kl_
     acc = (single or {}).get("test_accuracy")
     raw_acc = (raw or {}).get("test_accuracy")
     prod_acc = (products or {}).get("test_accuracy")
-    return {"variant": variant, "readout": readout, "z_demo_dim": cfg.z_demo_dim, "kl_weight": cfg.kl_weight,
-            "steps": steps,
-            "cpu_s": time.process_time() - t0,
+    return {"variant": variant, "seed": seed, "readout": readout, "z_demo_dim": cfg.z_demo_dim,
+            "kl_weight": cfg.kl_weight, "steps": steps, "cpu_s": time.process_time() - t0,
             "single_demo_probe": acc, "raw_statistics_probe": raw_acc, "products_probe": prod_acc,
             "mean_of_k_probe": (means or {}).get("test_accuracy"),
             "products_k": cfg.max_demos, "delta_scale": [float(s) for s in scale],
@@ -151,6 +150,7 @@ def main() -> None:
     ap.add_argument("--data-dir", help="a data folder whose staging holds the demos (full; tiny simulates its own)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {', '.join(VARIANTS)}")
     ap.add_argument("--kl-weight", type=float, help="the final KL weight (default: EncoderConfig's)")
+    ap.add_argument("--seed", type=int, default=0, help="initialisation, batches, context sets and probe splits")
     ap.add_argument("--z-demo-dim", type=int, help="the size of z_demo (default: EncoderConfig's)")
     ap.add_argument("--readout", choices=READOUTS, default="last",
                     help="where the demo encoder's head reads the LSTM: its last output (the product's) or "
@@ -171,15 +171,17 @@ def main() -> None:
         episodes = [ep for t in terrains for ep in staged_episodes(args.data_dir, t, "scripted")]
     if not episodes:
         ap.error(f"{args.data_dir}: no staged scripted demos of {', '.join(terrains)}")
+    if args.seed < 0:
+        ap.error(f"--seed {args.seed}: give 0 or more")
     cells = []
     for v in variants:
-        cells.append(train_and_score(v, episodes, steps, kl_weight=args.kl_weight, readout=args.readout,
+        cells.append(train_and_score(v, episodes, steps, seed=args.seed, kl_weight=args.kl_weight, readout=args.readout,
                                      z_demo_dim=args.z_demo_dim))
         print(cells[-1], flush=True)
     out = Path(args.out)
     name = "zdemo_target" + ("" if args.kl_weight is None else f"-kl{args.kl_weight:g}") + \
         ("" if args.readout == "last" else f"-{args.readout}-readout") + \
-        ("" if args.z_demo_dim is None else f"-z{args.z_demo_dim}")
+        ("" if args.z_demo_dim is None else f"-z{args.z_demo_dim}") + ("" if args.seed == 0 else f"-seed{args.seed}")
     name += ".json"
     write_json_atomic(out / name, {"scale": args.scale, "data_dir": str(args.data_dir),
                                                   "terrains": list(terrains), "n_demos": len(episodes),
