@@ -11,7 +11,9 @@ noise, which no latent can predict. A latent then earns little for its KL, and t
 how the bucket moves under an action stay together. The variant `scaled_delta` decodes
 (c_t+1 - c_t) / s instead, s the per-channel std of that change over the training demos:
 every channel counts alike. The variant `no_context` decodes the same from z_demo and a_t
-alone (zeros for c_t): the context then cannot stand in for the terrain.
+alone (zeros for c_t): the context then cannot stand in for the terrain. The product offers
+that decoder as `EncoderConfig.demo_decoder = "action_response"` (a decoder without the c_t
+input, so its weights start from other random numbers than this variant's).
 
 `--z-demo-dim N` sets the latent's size; `--readout mean` puts the encoder's Gaussian head
 on the mean of its LSTM outputs over the demo instead of the last output (any variant), and
@@ -52,6 +54,7 @@ from excavrl.learning.encoders import (
     PaddedEpisodes,
     demo_vae_loss,
     gaussian_kl,
+    one_step_change_std,
     sample_set_latents,
 )
 from excavrl.learning.normalization import Normalizer
@@ -78,13 +81,6 @@ class MeanReadoutDemoVAE(DemoVAE):
         return mu, logvar.clamp(LOGVAR_MIN, LOGVAR_MAX)
 
 
-def delta_scale(demos: PaddedEpisodes) -> torch.Tensor:
-    """Per-channel std of the one-step change c_t+1 - c_t over every real transition of the demos."""
-    d = demos.contexts[:, 1:] - demos.contexts[:, :-1]
-    m = demos.step_mask().bool()
-    return d[m].std(0).clamp(min=1e-6)
-
-
 def scaled_delta_loss(vae: DemoVAE, demos: PaddedEpisodes, sets, kl_weight: float, scale: torch.Tensor,
                       generator: torch.Generator, see_context: bool = True) -> torch.Tensor:
     """demo_vae_loss with the decoder's output read as (c_t+1 - c_t) / scale; without
@@ -106,7 +102,7 @@ def train_and_score(variant: str, episodes: list, steps: int, seed: int = 0, kl_
     norm = Normalizer.fit(np.concatenate([ep.observations for ep in episodes]), OBS_NAMES)
     pool = DemoPool(episodes, cfg.demo_sources)
     demos = PaddedEpisodes.build(pool.episodes, norm)
-    scale = delta_scale(demos)
+    scale = one_step_change_std(demos)
     vae = (MeanReadoutDemoVAE if readout == "mean" else DemoVAE)(cfg, torch.Generator().manual_seed(seed))
     opt = torch.optim.Adam(vae.parameters(), lr=cfg.lr)
     rng, gen = np.random.default_rng(seed), torch.Generator().manual_seed(seed)

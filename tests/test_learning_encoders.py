@@ -176,6 +176,32 @@ def test_demo_loss_sums_the_target_demos_error_over_its_steps(encoders, episodes
     assert float(info["recon"]) == pytest.approx(float(info["recon_per_step"]) * float(steps.mean()), rel=1e-5)
 
 
+def test_action_response_decoder_predicts_the_scaled_change_from_z_and_the_action_alone(tmp_path, episodes):
+    cfg = EncoderConfig(hidden=16, decoder_hidden=(32,), max_demos=4, batch_size=8, steps=80, kl_warmup_steps=20,
+                        lr=3e-3, log_every=10, checkpoint_every=0, z_demo_dim=3, demo_decoder="action_response")
+    enc = train_encoders(episodes, tmp_path, cfg)
+    demos = PaddedEpisodes.build(episodes, enc.context_norm)
+    # the scale is the per-channel std of the one-step change over the real transitions
+    change = np.concatenate([np.diff(enc.context_norm.normalize(ep.observations), axis=0) for ep in episodes])
+    np.testing.assert_allclose(enc.demo.change_scale.numpy(), change.std(0, ddof=1), rtol=1e-4)
+    target = enc.demo.decode_target(demos.contexts)
+    np.testing.assert_allclose(target[0, 3].numpy(), (demos.contexts[0, 4] - demos.contexts[0, 3]).numpy()
+                               / enc.demo.change_scale.numpy(), rtol=1e-5)
+    z, a = torch.zeros(2, 3), demos.actions[:2, 0]
+    c = demos.contexts[:2, 0]
+    assert torch.equal(enc.demo.decode(z, c, a), enc.demo.decode(z, c + 5.0, a))  # the context is not an input
+    assert enc.z_demo(episodes[:4]).shape == (3,)
+    rec = json.loads((tmp_path / "diagnostics.json").read_text())["reconstruction"]
+    assert rec["demo_mse"] < 0.95 * rec["demo_mse_z0"]  # scored on its own target, z_demo helps
+    from excavrl.learning.train import load_encoders
+
+    again = load_encoders(tmp_path)  # the scale is saved with the weights
+    assert torch.equal(again.demo.change_scale, enc.demo.change_scale)
+    np.testing.assert_array_equal(again.z_demo(episodes[:3]), enc.z_demo(episodes[:3]))
+    with pytest.raises(ValueError, match="demo_decoder.*next_context, action_response"):
+        EncoderConfig(demo_decoder="next")
+
+
 def test_linear_probe_separates_separable_latents_and_not_noise():
     rng = np.random.default_rng(0)
     labels = np.repeat(np.array(["a", "b", "c"]), 30)

@@ -153,6 +153,10 @@ def test_config_errors_name_the_field():
         dataclasses.replace(preset("tiny"), methods=("iql", "sac"))
     with pytest.raises(ValueError, match="methods=\\[\\]: empty"):
         dataclasses.replace(preset("tiny"), methods=())
+    with pytest.raises(ValueError, match="demo_decoder='next'.*valid: next_context, action_response"):
+        dataclasses.replace(preset("tiny"), demo_decoder="next")
+    with pytest.raises(ValueError, match="z_demo_dim=0 must be >= 1"):
+        dataclasses.replace(preset("tiny"), z_demo_dim=0)
 
 
 def test_a_config_file_names_demonstrations_relative_to_its_folder(tmp_path):

@@ -1,7 +1,8 @@
 """Does the encoder pair encode anything? Reconstruction, a picture of z_demo, a linear probe.
 
-* Reconstruction: the decoders' next-context squared error (normalised units, mean over
-  channels and steps) with the posterior mean as latent, and with the prior mean (z = 0)
+* Reconstruction: each decoder's squared error on its own target (the next normalised
+  context; the demo decoder `action_response`: the scaled one-step change), mean over
+  channels and steps, with the posterior mean as latent, and with the prior mean (z = 0)
   instead: the gap is what the latent contributes.
 * A 2-D PCA (numpy SVD) of z_demo coloured by terrain: one dot per demo encoded alone
   (K = 1) and larger markers for products of K = 10 demos (the test-time setting).
@@ -27,13 +28,12 @@ from .encoders import ContextEncoders, DemoPool, PaddedEpisodes, product_of_gaus
 
 @torch.no_grad()
 def reconstruction_errors(encoders: ContextEncoders, episodes: Sequence[Episode]) -> dict:
-    """Next-context MSE of both decoders, with the posterior mean and with z = 0."""
+    """Both decoders' MSE on their targets, with the posterior mean and with z = 0."""
     padded = PaddedEpisodes.build(episodes, encoders.context_norm)
     mask = padded.step_mask().unsqueeze(-1)
-    target = padded.contexts[:, 1:]
     c, a = padded.contexts[:, :-1], padded.actions
 
-    def mse(pred: torch.Tensor) -> float:
+    def mse(pred: torch.Tensor, target: torch.Tensor = padded.contexts[:, 1:]) -> float:
         return float(((pred - target).square() * mask).sum() / (mask.sum() * target.shape[-1]))
 
     mu_t, _, _ = encoders.traj.posterior(padded.contexts)
@@ -43,8 +43,9 @@ def reconstruction_errors(encoders: ContextEncoders, episodes: Sequence[Episode]
     return {
         "trajectory_mse": mse(encoders.traj.decode(mu_t, c, a)),
         "trajectory_mse_z0": mse(encoders.traj.decode(torch.zeros_like(mu_t), c, a)),
-        "demo_mse": mse(encoders.demo.decode(mu_d, c, a)),
-        "demo_mse_z0": mse(encoders.demo.decode(torch.zeros_like(mu_d), c, a)),
+        "demo_mse": mse(encoders.demo.decode(mu_d, c, a), encoders.demo.decode_target(padded.contexts)),
+        "demo_mse_z0": mse(encoders.demo.decode(torch.zeros_like(mu_d), c, a),
+                           encoders.demo.decode_target(padded.contexts)),
     }
 
 

@@ -22,6 +22,12 @@ the rocks are). What each latent must explain is a whole stretch of transitions,
   the encoded ones (usually another one), summed over its steps, so z_demo must describe
   the terrain, not one episode.
 
+`EncoderConfig.demo_decoder` can give z_demo another decoder, `action_response`: the
+one-step change (c_t+1 - c_t) / s (s the per-channel std of that change over the
+training demos) from z_demo and a_t alone. Without c_t the context cannot stand in for
+the terrain, and every channel's change counts alike, so z_demo must carry how the
+terrain answers an action (`studies/zdemo_target.py` measures both decoders).
+
 Summing is what the ELBO asks for, and it matters: with one decoded step per z_t and the
 demo's error averaged over its ~100 steps, a latent could win at most one step's error
 for its KL, and at the paper's data scale both collapsed to the prior (2026-12-16,
@@ -55,6 +61,9 @@ from .networks import MLP
 from .normalization import Normalizer
 
 LOGVAR_MIN, LOGVAR_MAX = -10.0, 6.0  # keeps exp(logvar) and precisions finite
+# What the demo VAE's decoder predicts: the next context from (z, c_t, a_t), the paper's; or
+# the scaled one-step change of the context from (z, a_t) alone (module docstring).
+DEMO_DECODERS = ("next_context", "action_response")
 
 
 @dataclass(frozen=True)
@@ -64,6 +73,7 @@ class EncoderConfig:
     hidden: int = 128  # LSTM units of each encoder
     z_traj_dim: int = 8  # size of z_t
     z_demo_dim: int = 5  # size of z_demo
+    demo_decoder: str = "next_context"  # one of DEMO_DECODERS: what z_demo is trained to predict
     decoder_hidden: tuple[int, ...] = (128, 128)  # ReLU MLP of the next-context decoder
     decode_horizon: int = 10  # transitions z_t decodes from step t on: 1 s at 10 Hz (1: the next only; collapses)
     kl_weight: float = 0.1  # final weight of KL(q || N(0, I)); reconstruction is summed over channels
@@ -88,6 +98,7 @@ class EncoderConfig:
             "hidden": (self.hidden >= 1, ">= 1"),
             "z_traj_dim": (self.z_traj_dim >= 1, ">= 1"),
             "z_demo_dim": (self.z_demo_dim >= 1, ">= 1"),
+            "demo_decoder": (self.demo_decoder in DEMO_DECODERS, f"one of {', '.join(DEMO_DECODERS)}"),
             "decoder_hidden": (all(h >= 1 for h in self.decoder_hidden), "layer sizes >= 1"),
             "decode_horizon": (self.decode_horizon >= 1, ">= 1 (1: z_t decodes only the next transition)"),
             "kl_weight": (self.kl_weight >= 0, ">= 0"),
@@ -187,13 +198,18 @@ class TrajectoryVAE(nn.Module):
 
 
 class DemoVAE(nn.Module):
-    """q_phi2(z_demo | c_demo) and the decoder p(c_t+1 | z_demo, c_t, a_t)."""
+    """q_phi2(z_demo | c_demo) and its decoder: p(c_t+1 | z_demo, c_t, a_t) (`next_context`),
+    or p((c_t+1 - c_t) / s | z_demo, a_t) (`action_response`, s in the buffer `change_scale`)."""
 
     def __init__(self, cfg: EncoderConfig, generator: torch.Generator | None = None):
         super().__init__()
         self.lstm = _lstm(cfg.hidden, generator)
         self.head = _head(cfg.hidden, cfg.z_demo_dim, generator)
-        self.decoder = MLP(cfg.z_demo_dim + OBS_DIM + ACT_DIM, cfg.decoder_hidden, OBS_DIM, generator)
+        self.sees_context = cfg.demo_decoder == "next_context"
+        width = cfg.z_demo_dim + (OBS_DIM if self.sees_context else 0) + ACT_DIM
+        self.decoder = MLP(width, cfg.decoder_hidden, OBS_DIM, generator)
+        if not self.sees_context:  # set from the training demos by `set_change_scale`; saved with the weights
+            self.register_buffer("change_scale", torch.ones(OBS_DIM))
 
     def posterior(self, c: torch.Tensor, lengths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """c: (N, Tmax+1, 9) padded normalised demos of T = `lengths` steps -> mu, logvar (N, z).
@@ -205,7 +221,20 @@ class DemoVAE(nn.Module):
         return _split(self.head(out[torch.arange(len(lengths)), lengths]))
 
     def decode(self, z: torch.Tensor, c: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        return self.decoder(torch.cat([z, c, a], dim=-1))
+        """The decoder's prediction for transitions from contexts c (ignored by `action_response`)."""
+        return self.decoder(torch.cat([z, c, a] if self.sees_context else [z, a], dim=-1))
+
+    def decode_target(self, contexts: torch.Tensor) -> torch.Tensor:
+        """What `decode` predicts for the transitions of contexts (N, T+1, 9): (N, T, 9)."""
+        if self.sees_context:
+            return contexts[:, 1:]
+        return (contexts[:, 1:] - contexts[:, :-1]) / self.change_scale
+
+    @torch.no_grad()
+    def set_change_scale(self, demos: PaddedEpisodes) -> None:
+        """`action_response`: s = the per-channel std of c_t+1 - c_t over the demos' real transitions."""
+        if not self.sees_context:
+            self.change_scale.copy_(one_step_change_std(demos))
 
 
 @dataclass
@@ -237,6 +266,12 @@ class PaddedEpisodes:
         """(N, Tmax) 1 where step t < T of its episode (a transition c_t -> c_t+1 exists)."""
         steps = torch.arange(self.actions.shape[1])
         return (steps.unsqueeze(0) < self.lengths.unsqueeze(1)).float()
+
+
+def one_step_change_std(episodes: PaddedEpisodes) -> torch.Tensor:
+    """Per-channel std of the one-step change c_t+1 - c_t over every real transition (floored at 1e-6)."""
+    d = episodes.contexts[:, 1:] - episodes.contexts[:, :-1]
+    return d[episodes.step_mask().bool()].std(0).clamp(min=1e-6)
 
 
 def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -328,13 +363,14 @@ def sample_set_latents(vae: DemoVAE, demos: PaddedEpisodes, sets: ContextSets,
 def demo_vae_loss(vae: DemoVAE, demos: PaddedEpisodes, sets: ContextSets, kl_weight: float,
                   generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
     """Per context set: z ~ prod_k q(z | demo_k); the target demo's transitions decoded from z:
-    sum over its steps of ||c_t+1 - dec(z, c_t, a_t)||^2, + kl_weight * KL(prod || N(0, I));
-    averaged over the sets. `recon_per_step` is the error per decoded step."""
+    sum over its steps of ||c_t+1 - dec(z, c_t, a_t)||^2 (`action_response`: of the scaled
+    change from dec(z, a_t)), + kl_weight * KL(prod || N(0, I)); averaged over the sets.
+    `recon_per_step` is the error per decoded step."""
     z, mu, logvar = sample_set_latents(vae, demos, sets, generator)
     target = demos.select(sets.targets)
     steps = target.actions.shape[1]
     pred = vae.decode(z.unsqueeze(1).expand(-1, steps, -1), target.contexts[:, :-1], target.actions)
-    err = (pred - target.contexts[:, 1:]).square().sum(-1)
+    err = (pred - vae.decode_target(target.contexts)).square().sum(-1)
     mask = target.step_mask()
     recon = (err * mask).sum(1).mean()
     kl = gaussian_kl(mu, logvar).mean()

@@ -201,6 +201,7 @@ def train_encoders(episodes: Sequence[Episode], out_dir: str | Path, cfg: Encode
     pool.require(sorted({ep.terrain for ep in episodes}))
     every = PaddedEpisodes.build(episodes, norm)
     demos = PaddedEpisodes.build(pool.episodes, norm)
+    enc.demo.set_change_scale(demos)
     optimizers = {"traj": torch.optim.Adam(enc.traj.parameters(), lr=cfg.lr),
                   "demo": torch.optim.Adam(enc.demo.parameters(), lr=cfg.lr)}
     rng = np.random.default_rng(cfg.seed)

@@ -58,6 +58,10 @@ class ReproduceConfig:
     # parameter (levels^2 x 3 candidates) and episodes per candidate, on training beds.
     fixed_action_levels: int = 3
     fixed_action_episodes: int = 1
+    # The demo encoder (learning.encoders): z_demo's size and what its decoder predicts
+    # (DEMO_DECODERS); the paper's 5 and next context by default.
+    z_demo_dim: int = 5
+    demo_decoder: str = "next_context"
     # Policies retrained with one thing taken away (learning.ablations), evaluated beside the full ones.
     ablations: tuple[str, ...] = ()
     # The methods evaluated (METHODS). The stages compute only what these need (no fine-tuning
@@ -71,6 +75,7 @@ class ReproduceConfig:
 
     def __post_init__(self) -> None:
         from ..learning.ablations import get_ablation  # (torch is imported only by a config that trains)
+        from ..learning.encoders import DEMO_DECODERS
 
         for name in ("training_terrains", "held_out_terrains", "train_seeds", "ablations", "methods"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
@@ -90,8 +95,10 @@ class ReproduceConfig:
                              + f"; valid: {', '.join(METHODS)}.")
         if set(self.training_terrains) & set(self.held_out_terrains):
             raise ValueError("ReproduceConfig: a terrain cannot be both a training and a held-out terrain.")
+        if self.demo_decoder not in DEMO_DECODERS:
+            raise ValueError(f"ReproduceConfig.demo_decoder={self.demo_decoder!r}: valid: {', '.join(DEMO_DECODERS)}.")
         for name in ("scripted_episodes", "demo_k", "eval_trials", "finetune_rounds", "torch_threads",
-                     "fixed_action_levels", "fixed_action_episodes"):
+                     "fixed_action_levels", "fixed_action_episodes", "z_demo_dim"):
             if getattr(self, name) < 1:
                 raise ValueError(f"ReproduceConfig.{name}={getattr(self, name)} must be >= 1.")
         for name in ("teleop_episodes", "encoder_steps", "iql_steps", "bc_steps"):

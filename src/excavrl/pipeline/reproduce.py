@@ -205,7 +205,8 @@ class Pipeline:
         from ..learning import EncoderConfig, train_encoders
 
         c = self.cfg
-        cfg = EncoderConfig(steps=c.encoder_steps, max_demos=c.demo_k, kl_warmup_steps=max(1, c.encoder_steps // 4),
+        cfg = EncoderConfig(steps=c.encoder_steps, max_demos=c.demo_k, z_demo_dim=c.z_demo_dim,
+                            demo_decoder=c.demo_decoder, kl_warmup_steps=max(1, c.encoder_steps // 4),
                             checkpoint_every=0, log_every=max(1, c.encoder_steps // 20))
         key = {"training_data": self.hashes["training_data"], "encoder": dataclasses.asdict(cfg)}
 
