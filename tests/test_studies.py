@@ -19,6 +19,7 @@ EXPECT = {
                                                         "difference_to_today"}),
     "demo_information": ([], "cells", {"split", "linear_raw", "mlp_raw", "lstm_supervised", "raw_mean_of_k"}),
     "zdemo_target": ([], "cells", {"variant", "single_demo_probe", "raw_statistics_probe", "products_probe"}),
+    "encoder_variants": (["--workers", "1"], "cells", {"variant", "terrain", "method", "return_iqm", "n_jammed"}),
 }
 
 
