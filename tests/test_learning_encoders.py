@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from excavrl.data.episodes import OBS_NAMES
+from excavrl.learning.checkpoint import CheckpointError
 from excavrl.learning.diagnostics import linear_probe, pca_2d
 from excavrl.learning.encoders import (
     ContextEncoders,
@@ -200,6 +201,12 @@ def test_action_response_decoder_predicts_the_scaled_change_from_z_and_the_actio
     np.testing.assert_array_equal(again.z_demo(episodes[:3]), enc.z_demo(episodes[:3]))
     with pytest.raises(ValueError, match="demo_decoder.*next_context, action_response"):
         EncoderConfig(demo_decoder="next")
+    meta_path = tmp_path / "encoders" / "meta.json"  # encoders saved before the decoder was recorded
+    meta = json.loads(meta_path.read_text())
+    del meta["encoders"]["encoder_config"]["demo_decoder"]
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="did not record their demo decoder.*train them again"):
+        load_encoders(tmp_path)
 
 
 def test_linear_probe_separates_separable_latents_and_not_noise():

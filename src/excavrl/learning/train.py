@@ -154,6 +154,10 @@ def _encoder_meta(enc: ContextEncoders) -> dict:
 
 def encoders_from(tensors: dict[str, torch.Tensor], meta: dict, where: str) -> ContextEncoders:
     """Rebuild frozen encoders from a checkpoint's tensors and its `encoders` meta."""
+    if "demo_decoder" not in meta["encoder_config"]:  # its fingerprint covers a config without the field
+        raise ckpt.CheckpointError(f"{where}: these encoders were saved by an excavrl that did not record their "
+                                   "demo decoder (`EncoderConfig.demo_decoder`); train them again "
+                                   "(`excavrl train-encoders`, or rerun `excavrl reproduce`).")
     cfg = from_json(EncoderConfig, meta["encoder_config"])
     enc = ContextEncoders(cfg, Normalizer.from_json(meta["context_norm"]))
     ckpt.load_modules({"encoders": enc}, tensors, where)
