@@ -20,8 +20,8 @@ on the mean of its LSTM outputs over the demo instead of the last output (any va
 every cell also scores the probe on K = 10 posterior means averaged alike
 (`mean_of_k_probe`) beside their product.
 
-The variants train the demo VAE alone, with EncoderConfig's values (LSTM 128, z 5, KL
-0.1 after a 500-step warm-up, Adam 1e-3, 32 context sets of K ~ U{1..10}), on the same
+The variants train the demo VAE alone, with EncoderConfig's values (LSTM 128, z 5 unless
+--z-demo-dim, KL 0.1 after a 500-step warm-up, Adam 1e-3, 32 context sets of K ~ U{1..10}), on the same
 demos, batches and seed, and are scored by the diagnostics the encoders stage writes
 (`excavrl.learning.diagnostics`): the held-out linear probe on single-demo z_demo, the
 same probe on the demos' raw per-channel statistics, and the probe on products of K = 10.
@@ -97,8 +97,9 @@ def scaled_delta_loss(vae: DemoVAE, demos: PaddedEpisodes, sets, kl_weight: floa
 
 def train_and_score(variant: str, episodes: list, steps: int, seed: int = 0, kl_weight: float | None = None,
                     readout: str = "last", z_demo_dim: int | None = None) -> dict:
-    cfg = EncoderConfig(steps=steps, seed=seed, **({} if kl_weight is None else {"kl_weight": kl_weight}),
-                        **({} if z_demo_dim is None else {"z_demo_dim": z_demo_dim}))
+    # The variants are losses on the paper's decoder (it sees c_t, or zeros there), whatever the product's default.
+    cfg = EncoderConfig(steps=steps, seed=seed, demo_decoder="next_context", z_demo_dim=z_demo_dim or 5,
+                        **({} if kl_weight is None else {"kl_weight": kl_weight}))
     norm = Normalizer.fit(np.concatenate([ep.observations for ep in episodes]), OBS_NAMES)
     pool = DemoPool(episodes, cfg.demo_sources)
     demos = PaddedEpisodes.build(pool.episodes, norm)
@@ -147,7 +148,7 @@ def main() -> None:
     ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {', '.join(VARIANTS)}")
     ap.add_argument("--kl-weight", type=float, help="the final KL weight (default: EncoderConfig's)")
     ap.add_argument("--seed", type=int, default=0, help="initialisation, batches, context sets and probe splits")
-    ap.add_argument("--z-demo-dim", type=int, help="the size of z_demo (default: EncoderConfig's)")
+    ap.add_argument("--z-demo-dim", type=int, help="the size of z_demo (default: 5, the paper's)")
     ap.add_argument("--readout", choices=READOUTS, default="last",
                     help="where the demo encoder's head reads the LSTM: its last output (the product's) or "
                          "the mean of its outputs over the demo")
