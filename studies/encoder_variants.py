@@ -1,5 +1,5 @@
 """Does another demo encoder serve the general policy better? Each variant's general policy
-against the product encoders', paired by evaluation seed.
+against a reference encoder's, paired by evaluation seed.
 
     python studies/encoder_variants.py --scale full --workers 2 \
         --variant 'action_response_16={"z_demo_dim": 16, "demo_decoder": "action_response"}' \
@@ -9,7 +9,7 @@ One `excavrl reproduce` run per variant (`OUT/<name>/`): the general policy (one
 policy for every training terrain, z_demo telling them apart) beside `general_zero_z_demo`
 (the same weights with z_demo at the prior's mean), nothing else. A variant is
 ReproduceConfig's encoder fields (`z_demo_dim`, `demo_decoder`) as JSON. The reference is
-the same configuration with the product's encoders: a finished run's results.json
+the same configuration with the preset's own encoders: a finished run's results.json
 (`--reference`; its training data, seeds, update counts and trials must be this
 configuration's, which is checked) or, without one, a run here (`OUT/reference/`). The
 runs share the first run's data stage.
@@ -48,7 +48,7 @@ SCALES = {
              {"action_response_3": {"z_demo_dim": 3, "demo_decoder": "action_response"}}),
 }
 ENCODER_FIELDS = ("z_demo_dim", "demo_decoder")
-PRODUCT = {"z_demo_dim": 5, "demo_decoder": "next_context"}  # what a config without the fields ran
+BEFORE_FIELDS = {"z_demo_dim": 5, "demo_decoder": "next_context"}  # what a config without the fields ran
 # The configuration a reference must share with the variants' runs (its encoder fields aside).
 SAME = ("training_terrains", "scripted_episodes", "teleop_episodes", "demo_k", "train_seeds", "encoder_steps",
         "iql_steps", "eval_trials", "data_seed", "torch_threads")
@@ -89,13 +89,11 @@ def check_reference(reference: dict, config: dict, run: dict | None = None) -> N
     differ = [k for k in SAME if list_or_value(config.get(k)) != list_or_value(got.get(k))]
     if run is not None and reference["stage_hashes"].get("training_data") != run["stage_hashes"]["training_data"]:
         differ.append("training data")
-    if enc := [k for k in ENCODER_FIELDS if got.get(k, PRODUCT[k]) != PRODUCT[k]]:
-        differ += [f"{k} (not the product's)" for k in enc]
     if missing := [m for m in METHODS if not any(m in cells for cells in reference["cells"].values())]:
         differ += [f"its {m} trials" for m in missing]
     if differ:
         raise ValueError(f"it differs from this study's runs in {', '.join(differ)}; give a run of "
-                         "the same configuration with the product's encoders, or leave --reference out.")
+                         "the same configuration with the reference encoders, or leave --reference out.")
 
 
 def list_or_value(v):
@@ -146,7 +144,7 @@ def main() -> None:
     ap.add_argument("--scale", choices=sorted(SCALES), default="tiny")
     ap.add_argument("--variant", action="append", default=[], help="NAME=JSON of encoder fields (repeatable; "
                                                                     "default: the scale's)")
-    ap.add_argument("--reference", help="results.json of a finished run of this configuration with the product's "
+    ap.add_argument("--reference", help="results.json of a finished run of this configuration with the preset's "
                                         "encoders (default: run it here)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=str(Path(__file__).with_suffix("")))
@@ -186,7 +184,9 @@ def main() -> None:
     rows = [r for name, res in results.items() for r in cell_rows(name, res)]
     write_json_atomic(out / "encoder_variants.json",
                       {"scale": args.scale, "variants": variants, "reference": args.reference or str(out / "reference"),
-                       "rule": RULE, "cells": rows, "differences": differences(results),
+                       "reference_encoder": {k: results["reference"]["config"].get(k, v)
+                                            for k, v in BEFORE_FIELDS.items()},
+                      "rule": RULE, "cells": rows, "differences": differences(results),
                        "versions": results[next(iter(configs))]["versions"]})
     for d in differences(results):
         v = d["difference"]
