@@ -381,17 +381,19 @@ def test_the_ablations_stage_trains_each_variant_for_every_seed(tmp_path, monkey
         dataclasses.replace(cfg, ablations=("no_such",))
 
 
-def test_the_zero_z_demo_ablation_runs_the_general_policys_own_weights_with_z_demo_zero(tmp_path, monkeypatch):
+def test_the_z_demo_ablations_run_the_general_policys_own_weights_with_zero_or_another_terrains_z_demo(
+        tmp_path, monkeypatch):
     import excavrl.pipeline.evaluate as ev
     from excavrl.pipeline import policies, reproduce
 
     cfg = dataclasses.replace(preset("tiny"), training_terrains=("sand", "wood_blocks"),
                               held_out_terrains=("red_mulch",), methods=("general",),
-                              ablations=("general_zero_z_demo",), filmstrips=False)
+                              ablations=("general_zero_z_demo", "general_other_z_demo"), filmstrips=False)
     jobs, cells = [], {}
+    own = {"sand": [0.5, -0.5], "wood_blocks": [1.0, 2.0], "red_mulch": [3.0, 3.0]}
     monkeypatch.setattr(reproduce, "run_tasks", lambda fn, tasks, *a, **k: jobs.append(list(tasks)) or [])
     monkeypatch.setattr(ev, "evaluate_cells", lambda runs, *a, **k: cells.update(runs) or {})
-    monkeypatch.setattr(reproduce.Pipeline, "z_demo", lambda self, terrain: [0.5, -0.5])
+    monkeypatch.setattr(reproduce.Pipeline, "z_demo", lambda self, terrain: own[terrain])
     monkeypatch.setattr(policies, "checkpoint_spec", lambda path, z: {"path": str(path), "z_demo": z})
     pipe = Pipeline(cfg, tmp_path, workers=1, log=lambda m: None)
     pipe.hashes.update(encoders="e", data="d")
@@ -399,11 +401,16 @@ def test_the_zero_z_demo_ablation_runs_the_general_policys_own_weights_with_z_de
     pipe.policies(), pipe.ablations(), pipe.finetune(), pipe.fixed_action(), pipe.evaluate()
     assert [Path(j.dest).relative_to(tmp_path).parts[1] for j in jobs[0]] == ["general"]
     assert not any(jobs[1:]), "the ablation trained weights of its own"
+    donor = {"sand": "wood_blocks", "wood_blocks": "sand", "red_mulch": "sand"}  # held out: the first's
     for terrain in ("sand", "wood_blocks", "red_mulch"):
-        full, ablated = cells[(terrain, "general", 0)][1], cells[(terrain, "general_zero_z_demo", 0)][1]
-        assert ablated["path"] == full["path"] and full["z_demo"] == [0.5, -0.5] and ablated["z_demo"] == [0.0, 0.0]
+        full, zero, other = (cells[(terrain, m, 0)][1] for m in ("general", "general_zero_z_demo",
+                                                                  "general_other_z_demo"))
+        assert zero["path"] == other["path"] == full["path"] and full["z_demo"] == own[terrain]
+        assert zero["z_demo"] == [0.0, 0.0] and other["z_demo"] == own[donor[terrain]]
     with pytest.raises(ValueError, match="methods must include 'general'"):
         dataclasses.replace(cfg, methods=("iql",))
+    with pytest.raises(ValueError, match="general_other_z_demo.*two or more training terrains"):
+        dataclasses.replace(cfg, training_terrains=("sand",))
 
 
 def test_a_finished_finetuning_job_is_kept_and_a_changed_one_runs_again(tmp_path):

@@ -2,7 +2,7 @@
 
 Each is named in `ReproduceConfig.ablations`. Most are retrained by the pipeline's
 `ablations` stage for every training seed, with the same data, updates and evaluation
-seeds as the policy it ablates; one that only changes an input (`zero_z_demo`) runs the
+seeds as the policy it ablates; one that only changes an input (its `z_demo`) runs the
 full policy's own weights. The report pairs each with the policy it ablates (Table 4).
 What each one asks:
 
@@ -15,7 +15,11 @@ What each one asks:
     iql_no_reward_scale    per-terrain IQL with rewards unscaled
     general_unjammed_scale the general policy with the unjammed reward scale
     general_zero_z_demo    the general policy's own weights given z_demo = 0 (the prior's
-                           mean: no terrain information): what z_demo tells the policy
+                           mean: no terrain information): how much the policy depends on
+                           z_demo (zero lies off the terrains' z_demo it was trained on)
+    general_other_z_demo   its own weights given another training terrain's z_demo
+                           (`z_demo_donor`): whether it acts on the terrain z_demo names,
+                           with an input it was trained on
 """
 
 from __future__ import annotations
@@ -29,16 +33,20 @@ class Ablation:
     kind: str  # the policy it ablates: "iql" (one per training terrain) or "general" (all training terrains)
     encoders: bool = True  # False: trained and run on s = c
     iql: dict = field(default_factory=dict)  # IQLConfig fields that differ from the full policy's
-    zero_z_demo: bool = False  # True: not retrained; the full policy evaluated with z_demo = 0
+    # The z_demo it runs with: "own" (its terrain's; retrained), or, not retrained, the full
+    # policy evaluated with "zero" or with the z_demo of "other_terrain" (`z_demo_donor`).
+    z_demo: str = "own"
 
     @property
     def trains(self) -> bool:
         """Whether it has weights of its own (False: it runs the ablated policy's)."""
-        return not self.zero_z_demo
+        return self.z_demo == "own"
 
     def __post_init__(self) -> None:
         if self.kind not in ("iql", "general"):
             raise ValueError(f"Ablation {self.name!r}: kind {self.kind!r} is not 'iql' or 'general'.")
+        if self.z_demo not in ("own", "zero", "other_terrain"):
+            raise ValueError(f"Ablation {self.name!r}: z_demo {self.z_demo!r} is not 'own', 'zero' or 'other_terrain'.")
 
 
 ABLATIONS = {a.name: a for a in (
@@ -47,8 +55,18 @@ ABLATIONS = {a.name: a for a in (
     Ablation("iql_unjammed_scale", "iql", iql={"reward_scaling": "unjammed_range"}),
     Ablation("iql_no_reward_scale", "iql", iql={"reward_scaling": "none"}),
     Ablation("general_unjammed_scale", "general", iql={"reward_scaling": "unjammed_range"}),
-    Ablation("general_zero_z_demo", "general", zero_z_demo=True),
+    Ablation("general_zero_z_demo", "general", z_demo="zero"),
+    Ablation("general_other_z_demo", "general", z_demo="other_terrain"),
 )}
+
+
+def z_demo_donor(terrain: str, training_terrains: tuple[str, ...]) -> str:
+    """The terrain whose z_demo `general_other_z_demo` gives on `terrain`: the next training
+    terrain in the config's order (the last gets the first's); a held-out terrain gets the
+    first training terrain's (`ReproduceConfig` asks for two or more)."""
+    if terrain not in training_terrains:
+        return training_terrains[0]
+    return training_terrains[(training_terrains.index(terrain) + 1) % len(training_terrains)]
 
 
 def get_ablation(name: str) -> Ablation:

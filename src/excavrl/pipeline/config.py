@@ -74,7 +74,7 @@ class ReproduceConfig:
     demonstrations_from: str = ""
 
     def __post_init__(self) -> None:
-        from ..learning.ablations import get_ablation  # (torch is imported only by a config that trains)
+        from ..learning.ablations import get_ablation
         from ..learning.encoders import DEMO_DECODERS
 
         for name in ("training_terrains", "held_out_terrains", "train_seeds", "ablations", "methods"):
@@ -84,6 +84,10 @@ class ReproduceConfig:
             if not a.trains and a.kind not in self.methods:
                 raise ValueError(f"ReproduceConfig.ablations: {name!r} runs the {a.kind!r} policy's weights, "
                                  f"so methods must include {a.kind!r} (methods={list(self.methods)}).")
+            if a.z_demo == "other_terrain" and len(self.training_terrains) < 2:
+                raise ValueError(f"ReproduceConfig.ablations: {name!r} gives each terrain another training "
+                                 f"terrain's z_demo, so it needs two or more training terrains "
+                                 f"(training_terrains={list(self.training_terrains)}).")
         for t in self.training_terrains + self.held_out_terrains:
             get_terrain(t)  # unknown ids fail here, naming the valid ones
         if not self.training_terrains:

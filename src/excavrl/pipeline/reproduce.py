@@ -37,7 +37,7 @@ import numpy as np
 from ..data.episodes import DEMO_SOURCES
 from ..envs import PenetrationConfig
 from ..envs.beds import settle_strips, uncached_strips
-from ..learning.ablations import get_ablation
+from ..learning.ablations import get_ablation, z_demo_donor
 from ..report.tables import METHODS
 from ..runtime.executor import current_executor, record_tasks
 from ..runtime.files import move_aside, read_json_record, short_hash, write_json_atomic
@@ -405,9 +405,10 @@ class Pipeline:
                         if a.trains:
                             path = self._ablation_dir(name, terrain if a.kind == "iql" else None, s)
                             z_in = z if a.encoders else None
-                        else:  # the full policy's weights, z_demo set to the prior's mean
+                        else:  # the full policy's weights, with another z_demo
                             path = self.policy_dir(a.kind, terrain if a.kind == "iql" else None, s)
-                            z_in = [0.0] * len(z)
+                            z_in = ([0.0] * len(z) if a.z_demo == "zero" else
+                                    self.z_demo(z_demo_donor(terrain, c.training_terrains)))
                         runs[(terrain, name, s)] = (terrain, checkpoint_spec(path, z_in), s)
             seeds = eval_seeds(c.eval_trials)
             # The trials the filmstrips show record their states: the pictures cost no second simulation.
