@@ -6,8 +6,9 @@ against a reference encoder's, paired by evaluation seed.
         --reference docs/results/ablations-10k/results.json
 
 One `excavrl reproduce` run per variant (`OUT/<name>/`): the general policy (one IQL
-policy for every training terrain, z_demo telling them apart) beside `general_zero_z_demo`
-(the same weights with z_demo at the prior's mean), nothing else. A variant is
+policy for every training terrain, z_demo telling them apart) beside the same weights with
+z_demo at the prior's mean (`general_zero_z_demo`) and with the other training terrain's
+z_demo (`general_other_z_demo`, full scale), nothing else. A variant is
 ReproduceConfig's encoder fields (`z_demo_dim`, `demo_decoder`) as JSON. The reference is
 the same configuration with the preset's own encoders: a finished run's results.json
 (`--reference`; its training data, seeds, update counts and trials must be this
@@ -41,7 +42,7 @@ from excavrl.runtime.files import write_json_atomic
 SCALES = {
     "full": ("paper", {"training_terrains": ["sand", "wood_blocks"], "held_out_terrains": [], "train_seeds": [0, 1, 2],
                        "iql_steps": 10_000, "eval_trials": 10, "methods": ["general"],
-                       "ablations": ["general_zero_z_demo"], "filmstrips": False},
+                       "ablations": ["general_zero_z_demo", "general_other_z_demo"], "filmstrips": False},
              {"action_response_16": {"z_demo_dim": 16, "demo_decoder": "action_response"}}),
     "tiny": ("tiny", {"held_out_terrains": [], "methods": ["general"], "ablations": ["general_zero_z_demo"],
                       "filmstrips": False},
@@ -52,12 +53,15 @@ BEFORE_FIELDS = {"z_demo_dim": 5, "demo_decoder": "next_context"}  # what a conf
 # The configuration a reference must share with the variants' runs (its encoder fields aside).
 SAME = ("training_terrains", "scripted_episodes", "teleop_episodes", "demo_k", "train_seeds", "encoder_steps",
         "iql_steps", "eval_trials", "data_seed", "torch_threads")
-METHODS = ("general", "general_zero_z_demo")
+ABLATED = {"general_zero_z_demo": "zeroed z_demo", "general_other_z_demo": "other terrain's z_demo"}
+METHODS = ("general", *ABLATED)
 RULE = ("Per terrain, the paired IQM difference variant - reference of the general policy's return over the "
         "evaluation seeds (each seed's mean over the training seeds), with its stratified bootstrap 95% interval: "
         "above zero, the variant's z_demo serves the general policy better on that terrain; below zero, worse; "
         "spanning zero, no difference the run resolves. Within each run, general - general_zero_z_demo says the "
-        "same of z_demo against no z_demo. Jams are counted beside and judged apart. The product's demo encoder "
+        "same of z_demo against no z_demo, and general - general_other_z_demo of the terrain's own z_demo against "
+        "another training terrain's (above zero: the policy acts on the terrain z_demo names). Jams are counted "
+        "beside and judged apart. The product's demo encoder "
         "becomes a variant only if no terrain reads 'worse' here and its products-of-10 probe "
         "(studies/zdemo_target.py) is at least 0.81 on each of 3 seeds (the product's 0.73 plus twice the probe's "
         "resolution of about 0.04).")
@@ -89,7 +93,7 @@ def check_reference(reference: dict, config: dict, run: dict | None = None) -> N
     differ = [k for k in SAME if list_or_value(config.get(k)) != list_or_value(got.get(k))]
     if run is not None and reference["stage_hashes"].get("training_data") != run["stage_hashes"]["training_data"]:
         differ.append("training data")
-    if missing := [m for m in METHODS if not any(m in cells for cells in reference["cells"].values())]:
+    if missing := [m for m in config["ablations"] if not any(m in cells for cells in reference["cells"].values())]:
         differ += [f"its {m} trials" for m in missing]
     if differ:
         raise ValueError(f"it differs from this study's runs in {', '.join(differ)}; give a run of "
@@ -125,7 +129,7 @@ def difference(a: list, b: list) -> dict | None:
 
 
 def differences(results: dict[str, dict]) -> list[dict]:
-    """Each variant's general against the reference's, and each run's general against its zeroed z_demo."""
+    """Each variant's general against the reference's, and each run's general against its z_demo ablations."""
     ref = results["reference"]["cells"]
     out = []
     for name, res in results.items():
@@ -134,8 +138,10 @@ def differences(results: dict[str, dict]) -> list[dict]:
             if name != "reference":
                 d = difference(general, ref.get(terrain, {}).get("general", {}).get("trials", []))
                 out.append({"variant": name, "terrain": terrain, "compared": "variant - reference", "difference": d})
-            d = difference(general, cells.get("general_zero_z_demo", {}).get("trials", []))
-            out.append({"variant": name, "terrain": terrain, "compared": "general - zeroed z_demo", "difference": d})
+            for method, what in ABLATED.items():
+                if method in cells:
+                    d = difference(general, cells[method]["trials"])
+                    out.append({"variant": name, "terrain": terrain, "compared": f"general - {what}", "difference": d})
     return out
 
 
@@ -147,6 +153,9 @@ def main() -> None:
     ap.add_argument("--reference", help="results.json of a finished run of this configuration with the preset's "
                                         "encoders (default: run it here)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--reuse-other-code", action="store_true",
+                    help="keep stages another code version computed (reproduce's option), e.g. a variant's "
+                         "encoders and policies when only an ablation was added")
     ap.add_argument("--out", default=str(Path(__file__).with_suffix("")))
     args = ap.parse_args()
     if args.workers < 1:
@@ -173,7 +182,8 @@ def main() -> None:
             (run / "stages").mkdir(parents=True, exist_ok=True)
             shutil.copy2(first / "stages" / "data.json", run / "stages" / "data.json")
         print(f"encoder variants: {name} in {run}", flush=True)
-        Pipeline(cfg, run, args.workers, log=lambda m: print(f"  {m}", flush=True)).run()
+        Pipeline(cfg, run, args.workers, log=lambda m: print(f"  {m}", flush=True),
+                 reuse_other_code=args.reuse_other_code).run()
         results[name] = json.loads((run / "results.json").read_text())
     if reference is not None:
         try:
@@ -190,7 +200,7 @@ def main() -> None:
                        "versions": results[next(iter(configs))]["versions"]})
     for d in differences(results):
         v = d["difference"]
-        print(f"{d['terrain']:12s} {d['variant']:20s} {d['compared']:24s} "
+        print(f"{d['terrain']:12s} {d['variant']:20s} {d['compared']:32s} "
               + ("-" if v is None else f"{v['iqm']:+.1f} [{v['iqm_ci'][0]}, {v['iqm_ci'][1]}] {v['reading']}"))
     print(f"wrote {out / 'encoder_variants.json'}")
 
