@@ -192,13 +192,14 @@ def main() -> None:
             ap.error(f"--reference {args.reference}: {exc}")
         results = {"reference": reference, **results}
     rows = [r for name, res in results.items() for r in cell_rows(name, res)]
+    diffs = differences(results)
     write_json_atomic(out / "encoder_variants.json",
                       {"scale": args.scale, "variants": variants, "reference": args.reference or str(out / "reference"),
                        "reference_encoder": {k: results["reference"]["config"].get(k, v)
                                             for k, v in BEFORE_FIELDS.items()},
-                      "rule": RULE, "cells": rows, "differences": differences(results),
+                      "rule": RULE, "cells": rows, "differences": diffs,
                        "versions": results[next(iter(configs))]["versions"]})
-    for d in differences(results):
+    for d in diffs:
         v = d["difference"]
         print(f"{d['terrain']:12s} {d['variant']:20s} {d['compared']:32s} "
               + ("-" if v is None else f"{v['iqm']:+.1f} [{v['iqm_ci'][0]}, {v['iqm_ci'][1]}] {v['reading']}"))

@@ -40,12 +40,12 @@ def reconstruction_errors(encoders: ContextEncoders, episodes: Sequence[Episode]
     mu_t = mu_t[:, :-1]
     mu_d, _ = encoders.demo.posterior(padded.contexts, padded.lengths)
     mu_d = mu_d.unsqueeze(1).expand(-1, c.shape[1], -1)
+    demo_target = encoders.demo.decode_target(padded.contexts)
     return {
         "trajectory_mse": mse(encoders.traj.decode(mu_t, c, a)),
         "trajectory_mse_z0": mse(encoders.traj.decode(torch.zeros_like(mu_t), c, a)),
-        "demo_mse": mse(encoders.demo.decode(mu_d, c, a), encoders.demo.decode_target(padded.contexts)),
-        "demo_mse_z0": mse(encoders.demo.decode(torch.zeros_like(mu_d), c, a),
-                           encoders.demo.decode_target(padded.contexts)),
+        "demo_mse": mse(encoders.demo.decode(mu_d, c, a), demo_target),
+        "demo_mse_z0": mse(encoders.demo.decode(torch.zeros_like(mu_d), c, a), demo_target),
     }
 
 

@@ -269,7 +269,8 @@ class PaddedEpisodes:
 
 
 def one_step_change_std(episodes: PaddedEpisodes) -> torch.Tensor:
-    """Per-channel std of the one-step change c_t+1 - c_t over every real transition (floored at 1e-6)."""
+    """Per-channel std of the one-step change c_t+1 - c_t over every real transition, floored at
+    1e-6 (normalised units) so a channel that never changes divides by a number, not by zero."""
     d = episodes.contexts[:, 1:] - episodes.contexts[:, :-1]
     return d[episodes.step_mask().bool()].std(0).clamp(min=1e-6)
 
