@@ -15,7 +15,12 @@ the evaluation beds (30 per cell). tiny: the tiny preset's sand at 20 and 40 upd
 
 Each run resumes where it stopped (reproduce's stages and checkpoints), so the study can be
 run in pieces; OUT/learning_curve.json is rewritten after every finished count, its verdict
-read from the counts finished so far (`complete` says when that is all of them).
+read from the counts finished so far (`complete` says when that is all of them). Every
+finished count also leaves a record small enough to commit, OUT/record/iql-<N>/ (its
+results, configuration and encoder diagnostics): `--measured DIR` takes the counts recorded
+in DIR instead of running them again, after checking that they were measured with this
+configuration, the same training data and the same encoders to the last digit (encoders
+retrained from the same data and seeds on one CPU model are; on another they are not).
 
 The rule that reads the curve (`RULE`) was fixed before any full run (issue "evidence a
 reviewer accepts", item 4).
@@ -48,6 +53,8 @@ RULE = ("A count N is enough when, on every terrain, no larger measured count be
         "largest count and no count is enough (null); a count whose intervals cannot be computed (under 2 "
         "evaluation seeds) is not enough either.")
 SHARED_STAGES = ("data", "encoders")  # what every count's run computes alike
+RECORD_FILES = {"results.json": "results.json", "config.json": "config.json",
+                "encoders/diagnostics.json": "encoder-diagnostics.json"}  # run file -> record file
 
 
 def config_for(scale: str, steps: int, ablations: list[str] | None):
@@ -69,6 +76,55 @@ def share_stages(first: Path, run: Path) -> None:
             shutil.copytree(first / stage, run / stage, dirs_exist_ok=False)
         (run / "stages").mkdir(parents=True, exist_ok=True)
         shutil.copy2(marker, run / "stages" / f"{stage}.json")
+
+
+def write_record(run: Path, dest: Path) -> None:
+    """Copy what the curve reads from a finished count's run to `dest` (a few hundred kB)."""
+    dest.mkdir(parents=True, exist_ok=True)
+    for src, name in RECORD_FILES.items():
+        shutil.copy2(run / src, dest / name)
+
+
+def comparable_config(config: dict) -> dict:
+    """A run's configuration without what may differ between counts of one curve (the update
+    count, and where the shipped demonstrations were read from: the data's hash checks those)."""
+    return {k: v for k, v in config.items() if k not in ("iql_steps", "demonstrations_from")}
+
+
+def load_measured(folder: Path, configs: dict) -> dict[int, dict]:
+    """The counts of `configs` recorded in folder/iql-<N>: {N: {"results", "encoders"}}, each
+    checked to be that count's configuration."""
+    measured = {}
+    for n, cfg in configs.items():
+        rec = folder / f"iql-{n}"
+        if not (rec / "results.json").exists():
+            continue
+        missing = [name for name in RECORD_FILES.values() if not (rec / name).exists()]
+        if missing:
+            raise SystemExit(f"--measured {folder}: {rec} lacks {', '.join(missing)}; record a count with "
+                             "the study itself (OUT/record/iql-<N>/), or remove the folder to run that count.")
+        results = json.loads((rec / "results.json").read_text())
+        want = comparable_config(json.loads(json.dumps(cfg.to_dict())))  # tuples as the record's lists
+        got = comparable_config(results["config"])
+        if got != want or results["config"]["iql_steps"] != n:
+            diff = sorted(k for k in set(want) | set(got) if want.get(k) != got.get(k))
+            raise SystemExit(f"--measured {folder}: iql-{n} was run with another configuration "
+                             f"(differs in {', '.join(diff) or 'iql_steps'}); run that count again without it.")
+        measured[n] = {"results": results, "encoders": json.loads((rec / "encoder-diagnostics.json").read_text())}
+    return measured
+
+
+def check_same_inputs(measured: dict[int, dict], results: dict, encoders: dict) -> None:
+    """Refuse recorded counts whose training data or encoders are not those of the run made here."""
+    for n, rec in sorted(measured.items()):
+        data_then = rec["results"]["stage_hashes"]["training_data"]
+        if data_then != results["stage_hashes"]["training_data"]:
+            raise SystemExit(f"--measured: iql-{n} was trained on other data (hash {data_then}, here "
+                             f"{results['stage_hashes']['training_data']}); rerun the whole curve without --measured.")
+        if rec["encoders"]["reconstruction"] != encoders["reconstruction"]:
+            raise SystemExit(f"--measured: iql-{n}'s encoders differ from the ones trained here (reconstruction "
+                             f"{rec['encoders']['reconstruction']} against {encoders['reconstruction']}): "
+                             "another CPU model or code version; rerun the whole curve without --measured.")
 
 
 def curve_rows(results: dict[int, dict], methods: list[str]) -> list[dict]:
@@ -154,6 +210,19 @@ def figure(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def write_report(out: Path, scale: str, counts, methods: list[str], results: dict[int, dict]) -> None:
+    """OUT/learning_curve.json and its figure from the counts finished so far."""
+    rows = curve_rows(results, methods)
+    write_json_atomic(out / "learning_curve.json",
+                      {"scale": scale, "counts": list(counts), "finished": sorted(results),
+                       # the verdict reads the finished counts only: final once every count is
+                       "complete": sorted(results) == sorted(counts),
+                       "methods": methods, "rows": rows, "verdict": verdict(results),
+                       # each count's code and package versions (counts read with --measured keep theirs)
+                       "versions": {str(n): results[n]["versions"] for n in sorted(results)}})
+    figure(rows, out / "learning_curve.png")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scale", choices=sorted(SCALES), default="tiny")
@@ -164,6 +233,8 @@ def main() -> None:
     ap.add_argument("--reuse-other-code", action="store_true",
                     help="keep stages computed by another code version (reproduce's option): the counts then "
                          "share the first count's encoders even after the code changed")
+    ap.add_argument("--measured", help="a folder of recorded counts (iql-<N>/ as the study writes under "
+                                       "OUT/record/): those counts are read, not run again")
     ap.add_argument("--out", default=str(Path(__file__).with_suffix("")))
     args = ap.parse_args()
     counts = SCALES[args.scale][2]
@@ -180,23 +251,23 @@ def main() -> None:
     out = Path(args.out)
     configs = {n: config_for(args.scale, n, ablations) for n in counts}  # every config checked before any run
     methods = ["iql", *(ablations or [])]
-    results, first = {}, out / f"iql-{counts[0]}"
-    for n in counts:
+    measured = load_measured(Path(args.measured), configs) if args.measured else {}
+    results = {n: rec["results"] for n, rec in measured.items()}
+    to_run = [n for n in counts if n not in measured]
+    for n in to_run:
         run = out / f"iql-{n}"
-        if run != first:
-            share_stages(first, run)
+        if n != to_run[0]:
+            share_stages(out / f"iql-{to_run[0]}", run)
         print(f"learning curve: {n} updates in {run}", flush=True)
         Pipeline(configs[n], run, args.workers, log=lambda m: print(f"  {m}", flush=True),
                  reuse_other_code=args.reuse_other_code).run()
         results[n] = json.loads((run / "results.json").read_text())
-        rows = curve_rows(results, methods)
-        write_json_atomic(out / "learning_curve.json",
-                          {"scale": args.scale, "counts": list(counts), "finished": sorted(results),
-                           # the verdict reads the finished counts only: final once every count is
-                           "complete": sorted(results) == sorted(counts),
-                           "methods": methods, "rows": rows, "verdict": verdict(results),
-                           "versions": results[n]["versions"]})
-        figure(rows, out / "learning_curve.png")
+        if n == to_run[0]:
+            check_same_inputs(measured, results[n], json.loads((run / "encoders" / "diagnostics.json").read_text()))
+        write_record(run, out / "record" / f"iql-{n}")
+        write_report(out, args.scale, counts, methods, results)
+    if not to_run:
+        write_report(out, args.scale, counts, methods, results)
     print(f"wrote {out / 'learning_curve.json'}")
 
 

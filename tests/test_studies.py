@@ -1,6 +1,7 @@
 """Every study under studies/ smoke-run at its tiny scale, as its command line runs it."""
 import json
 import runpy
+import shutil
 import sys
 from pathlib import Path
 
@@ -54,3 +55,30 @@ def test_learning_curve_rule_picks_the_smallest_count_no_longer_run_beats():
     still_rising = {10: run(-60.0), 20: run(-45.0), 50: run(-30.0)}
     assert verdict(still_rising)["enough"] is None
     assert verdict({10: run(-30.0), 20: run(-60.0)})["enough"] == 10  # longer is worse: 10 is enough
+
+
+def test_learning_curve_reads_recorded_counts_and_refuses_a_record_of_other_encoders(tmp_path, monkeypatch):
+    def study(out, *extra):
+        monkeypatch.setattr(sys, "argv", ["learning_curve.py", "--scale", "tiny", "--workers", "1",
+                                          "--out", str(out), *extra])
+        runpy.run_path(str(STUDIES / "learning_curve.py"), run_name="__main__")
+        return json.loads((out / "learning_curve.json").read_text())
+
+    first = study(tmp_path / "first")
+    again = study(tmp_path / "again", "--measured", str(tmp_path / "first" / "record"))
+    assert again["rows"] == first["rows"] and again["complete"]
+    assert not list((tmp_path / "again").glob("iql-*")), "recorded counts must not be run again"
+
+    other = tmp_path / "other"
+    shutil.copytree(tmp_path / "first" / "record" / "iql-40", other / "iql-40")
+    diag = json.loads((other / "iql-40" / "encoder-diagnostics.json").read_text())
+    diag["reconstruction"]["trajectory_mse"] += 1e-9  # encoders trained on another CPU model
+    (other / "iql-40" / "encoder-diagnostics.json").write_text(json.dumps(diag))
+    with pytest.raises(SystemExit, match="encoders differ"):
+        study(tmp_path / "mixed", "--measured", str(other))
+
+    results = json.loads((other / "iql-40" / "results.json").read_text())
+    results["config"]["eval_trials"] += 1
+    (other / "iql-40" / "results.json").write_text(json.dumps(results))
+    with pytest.raises(SystemExit, match="another configuration .*eval_trials"):
+        study(tmp_path / "refused", "--measured", str(other))
