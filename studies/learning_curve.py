@@ -235,6 +235,8 @@ def main() -> None:
                          "share the first count's encoders even after the code changed")
     ap.add_argument("--measured", help="a folder of recorded counts (iql-<N>/ as the study writes under "
                                        "OUT/record/): those counts are read, not run again")
+    ap.add_argument("--report-only", action="store_true",
+                    help="run nothing: write the report from the --measured counts alone (a partial curve)")
     ap.add_argument("--out", default=str(Path(__file__).with_suffix("")))
     args = ap.parse_args()
     counts = SCALES[args.scale][2]
@@ -247,13 +249,15 @@ def main() -> None:
             ap.error(f"--steps {args.steps!r}: every count must be at least 1")
     if args.workers < 1:
         ap.error(f"--workers {args.workers}: give 1 or more")
+    if args.report_only and not args.measured:
+        ap.error("--report-only writes the report of recorded counts: give them with --measured DIR")
     ablations = args.ablations.split(",") if args.ablations else None
     out = Path(args.out)
     configs = {n: config_for(args.scale, n, ablations) for n in counts}  # every config checked before any run
     methods = ["iql", *(ablations or [])]
     measured = load_measured(Path(args.measured), configs) if args.measured else {}
     results = {n: rec["results"] for n, rec in measured.items()}
-    to_run = [n for n in counts if n not in measured]
+    to_run = [] if args.report_only else [n for n in counts if n not in measured]
     for n in to_run:
         run = out / f"iql-{n}"
         if n != to_run[0]:
@@ -267,6 +271,8 @@ def main() -> None:
         write_record(run, out / "record" / f"iql-{n}")
         write_report(out, args.scale, counts, methods, results)
     if not to_run:
+        if not results:
+            raise SystemExit(f"--measured {args.measured}: no recorded count (iql-<N>/results.json) of {list(counts)}.")
         write_report(out, args.scale, counts, methods, results)
     print(f"wrote {out / 'learning_curve.json'}")
 

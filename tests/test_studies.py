@@ -71,6 +71,9 @@ def test_learning_curve_reads_recorded_counts_and_refuses_a_record_of_other_enco
 
     other = tmp_path / "other"
     shutil.copytree(tmp_path / "first" / "record" / "iql-40", other / "iql-40")
+    partial = study(tmp_path / "partial", "--measured", str(other), "--report-only")  # runs nothing
+    assert partial["finished"] == [40] and not partial["complete"]
+    assert partial["rows"] == [r for r in first["rows"] if r["iql_steps"] == 40]
     diag = json.loads((other / "iql-40" / "encoder-diagnostics.json").read_text())
     diag["reconstruction"]["trajectory_mse"] += 1e-9  # encoders trained on another CPU model
     (other / "iql-40" / "encoder-diagnostics.json").write_text(json.dumps(diag))
