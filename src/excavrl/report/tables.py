@@ -55,6 +55,8 @@ METHOD_LABELS = {
     "iql_unjammed_scale": "π_j, unjammed reward scale",
     "iql_no_reward_scale": "π_j, unscaled rewards",
     "general_unjammed_scale": "π̄, unjammed reward scale",
+    "general_zero_z_demo": "π̄, z_demo zeroed",
+    "general_other_z_demo": "π̄, another terrain's z_demo",
 }
 TERRAIN_LABELS = {
     "sand": "Sand", "pea_pebbles": "Pea pebbles", "marble_chips": "Marble chips", "red_mulch": "Red mulch",
