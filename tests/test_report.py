@@ -527,7 +527,6 @@ def test_table_marks_absent_cells_and_mostly_jammed_returns():
     assert "0/20" in dict(table.blocks)["Sand"][-1][1]  # vertical downward does not jam on sand
 
 
-
 def test_every_method_and_ablation_has_a_column_label():
     """A table column headed by a config name instead of words is a column a reader cannot read."""
     from excavrl.learning.ablations import ABLATIONS
@@ -535,6 +534,7 @@ def test_every_method_and_ablation_has_a_column_label():
 
     unlabelled = [m for m in (*METHODS, *ABLATIONS) if m not in METHOD_LABELS]
     assert not unlabelled, f"no METHOD_LABELS entry for {unlabelled}"
+
 
 # ---------------------------------------------------------------- missing inputs and malformed files
 
