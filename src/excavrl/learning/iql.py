@@ -62,8 +62,9 @@ class IQLConfig:
     batch_size: int = 256  # transitions per update, sampled uniformly with replacement
     # Offline updates, also the cosine horizon. The reference's 1M updates of 256 on ~1M
     # D4RL transitions are ~256 passes; 50k updates give ~280 passes over the paper's
-    # ~45k transitions. Too long hurts here: on the paper-scale sand and wood-blocks data
-    # 10k beat 20k and 100k on evaluation beds (docs/learning.md, "How many offline updates?").
+    # ~45k transitions. Too long hurts here: on the paper-scale sand and wood-blocks data no
+    # longer count (20k, 50k, 100k) beat 10k on evaluation beds, and 50k and 100k were worse
+    # (docs/learning.md, "How many offline updates?"), so the paper preset runs 10k.
     steps: int = 50_000
     actor_schedule: Literal["cosine", "constant"] = "cosine"  # offline actor LR schedule
     # 1000 / return range (the reference), the same over the trajectories that did not jam
