@@ -128,19 +128,38 @@ def test_render_gives_a_picture_of_bucket_and_terrain():
 @pytest.mark.parametrize("terrain", ["sand", "wood_blocks"])
 def test_a_filmstrip_rendered_from_recorded_states_shows_the_rendered_frames(terrain, tmp_path):
     """The filmstrip renders only the frames it shows, from states recorded during the episode:
-    the same episode, and the pictures of rendering every step but for the one 2 ms physics step
-    a live frame's kinematics lag behind (a few edge pixels)."""
+    the same episode, and exactly the pictures of rendering every step live once a live
+    frame's kinematics are those of its state (mj_step leaves them one 2 ms physics step
+    behind, which moves a few edges, more where particles move fast)."""
     import imageio.v3 as iio
+    import mujoco
 
-    from excavrl.policies.render import render_episode
+    from excavrl.policies.baselines import make_policy
+    from excavrl.policies.render import render_episode, strip_indices
+    from excavrl.policies.rollout import run_episode
 
-    live = render_episode(terrain, "scripted", str(tmp_path / "frames"), seed=1, size=(60, 80), max_steps=4)
     strip = render_episode(terrain, "scripted", str(tmp_path / "strip.png"), seed=1, size=(60, 80), max_steps=4,
                            n_strip=5)
-    assert strip["episode_return"] == live["episode_return"] and strip["frames"] == live["frames"] == 5
-    frames = np.concatenate([iio.imread(p) for p in sorted((tmp_path / "frames").glob("frame_*.png"))], axis=1)
-    diff = np.abs(iio.imread(tmp_path / "strip.png").astype(int) - frames)
-    assert diff.mean() < 0.5 and (diff.max(-1) > 0).mean() < 0.02, (diff.mean(), (diff.max(-1) > 0).mean())
+    env = gym.make("excavrl/Penetration-v0", terrain=terrain, render_mode="rgb_array", render_size=(60, 80))
+
+    class LiveWithOwnKinematics(gym.Wrapper):
+        def render(self):
+            scene = self.env.unwrapped.scene
+            stale = self.env.render()
+            mujoco.mj_kinematics(scene.model, scene.data)
+            mujoco.mj_comPos(scene.model, scene.data)
+            mujoco.mj_camlight(scene.model, scene.data)
+            return stale, self.env.render()
+
+    pairs: list = []
+    live = run_episode(LiveWithOwnKinematics(env), make_policy("scripted"), 1, frames=pairs, max_steps=4)
+    env.close()
+    assert strip["episode_return"] == live.episode_return and strip["frames"] == len(pairs) == 5
+    shown = strip_indices(len(pairs), 5)
+    image = iio.imread(tmp_path / "strip.png")
+    assert np.array_equal(image, np.concatenate([pairs[i][1] for i in shown], axis=1))
+    stale = np.concatenate([pairs[i][0] for i in shown], axis=1)
+    assert np.abs(image.astype(int) - stale).mean() < 0.5  # the lag: a few edges, not another picture
 
 
 def test_the_same_actions_give_different_outcomes_on_different_beds():
