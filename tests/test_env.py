@@ -160,6 +160,11 @@ def test_a_filmstrip_rendered_from_recorded_states_shows_the_rendered_frames(ter
     assert np.array_equal(image, np.concatenate([pairs[i][1] for i in shown], axis=1))
     stale = np.concatenate([pairs[i][0] for i in shown], axis=1)
     assert np.abs(image.astype(int) - stale).mean() < 0.5  # the lag: a few edges, not another picture
+    # the live PNG frames `render_episode` writes to a folder are those stale live pictures
+    folder = render_episode(terrain, "scripted", str(tmp_path / "frames"), seed=1, size=(60, 80), max_steps=4)
+    written = [iio.imread(p) for p in sorted((tmp_path / "frames").glob("frame_*.png"))]
+    assert folder["frames"] == len(written) == 5
+    assert all(np.array_equal(w, p[0]) for w, p in zip(written, pairs, strict=True))
 
 
 def test_the_same_actions_give_different_outcomes_on_different_beds():
