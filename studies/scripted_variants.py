@@ -18,6 +18,8 @@ testbed issue's item 4: on every training terrain, success >= 0.8 and jam rate <
 check-sim's 20 seeds, with fragmented rocks still the hardest terrain by return. The stall
 rule (demonstrator v3) cleared it against v2 (`docs/data.md`, "Scripted demonstrator v3";
 `docs/results/scripted-variants/`); the default variant is now v2's rules without it.
+Demonstrator v4's candidates were screened on other seeds (`--first-seed 2100`, other training
+beds) before the one chosen met the bar on check-sim's (`docs/data.md`, "Scripted demonstrator v4").
 """
 
 from __future__ import annotations
@@ -91,7 +93,7 @@ def _rate(flags) -> dict:
 
 
 def main(scale: str, out: Path, workers: int, terrains=None, variants: dict | None = None,
-         today_from: Path | None = None) -> dict:
+         today_from: Path | None = None, first_seed: int = CHECK_SIM_SCRIPTED_SEED) -> dict:
     default_terrains, n, default_variants = SCALES[scale]
     terrains = tuple(terrains or default_terrains)
     variants = variants or default_variants
@@ -99,7 +101,7 @@ def main(scale: str, out: Path, workers: int, terrains=None, variants: dict | No
         rules(overrides)  # a bad field or terrain fails here, before any episode runs
     for t in terrains:
         get_terrain(t)
-    seeds = [CHECK_SIM_SCRIPTED_SEED + i for i in range(n)]
+    seeds = [first_seed + i for i in range(n)]
     everything = {"today": {}, **variants}
     tasks = [(t, name, o, s) for t in terrains for name, o in everything.items() for s in seeds]
     log = out / "scripted_variants.json.episodes.jsonl"
@@ -155,7 +157,9 @@ if __name__ == "__main__":
     ap.add_argument("--terrain", action="append", help="a terrain id (repeatable; default: the scale's)")
     ap.add_argument("--today-from", type=Path, help="a check-sim episode log (.episodes.jsonl) holding today's "
                                                     "scripted episodes on these seeds")
+    ap.add_argument("--first-seed", type=int, default=CHECK_SIM_SCRIPTED_SEED,
+                    help="the first of the seeds (default: check-sim's; others screen variants on other beds)")
     ap.add_argument("--variant", type=variant, action="append", help="NAME=JSON of ScriptedRules fields (repeatable)")
     a = ap.parse_args()
     main(a.scale, a.out, a.workers or default_workers(), a.terrain, dict(a.variant) if a.variant else None,
-         a.today_from)
+         a.today_from, a.first_seed)

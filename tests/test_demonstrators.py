@@ -127,3 +127,27 @@ def test_stall_rule_ranges_outside_table_1_are_refused():
         ScriptedRules(stall_F_lim_z_N=(60.0, 90.0))
     with pytest.raises(ValueError, match="stall_window_steps"):
         ScriptedRules(stall_window_steps=-1)
+
+
+def test_a_latched_stall_holds_after_progress_and_a_stalled_bucket_may_be_kept_from_stepping_up():
+    from excavrl.policies.baselines import Scripted, ScriptedRules
+
+    def states(rules, depths):
+        policy = Scripted(rules)
+        policy.reset(np.random.default_rng(0))
+        obs = np.zeros(9)
+        out = []
+        for d in depths:
+            obs[1] = -d
+            out.append(policy.track_stall(obs))
+        return out
+
+    depths = np.r_[np.full(12, 0.016), 0.02, 0.024, 0.028]  # stalled from step 11, then progress
+    assert states(ScriptedRules(), depths) == [False] * 10 + [True] * 2 + [False] * 3
+    assert states(ScriptedRules(stall_latched=True), depths) == [False] * 10 + [True] * 5
+    stuck = np.r_[np.arange(5) * 0.004, np.full(60, 0.016)]
+    free, down = _actions(ScriptedRules(), stuck), _actions(ScriptedRules(stall_down_probability=1.0), stuck)
+    assert (free[15:, 6] > 0).any() and (down[15:, 6] < 0).all()  # F_z 10 N: under the back-off force
+    assert np.array_equal(free[:14], down[:14])  # before the stall the rule changes no draw
+    with pytest.raises(ValueError, match="stall_down_probability"):
+        ScriptedRules(stall_down_probability=1.5)

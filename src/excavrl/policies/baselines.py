@@ -51,10 +51,21 @@ class ScriptedRules:
     stall_F_lim_z_N: tuple[float, float] = (60.0, 70.0)
     stall_a_lim_rad: tuple[float, float] = (0.15, 0.2)
     stall_d_lim_x_m: tuple[float, float] = (0.0225, 0.03)
+    # v4 candidates (off by default, so v3's episodes are unchanged draw for draw).
+    # `stall_latched`: once stalled, stay in the stall mode for the rest of the episode. Why:
+    # the bed's resistance grows with depth, so a force cap that stalled at one depth stalls
+    # deeper too; in v3 the mode ends after 3 mm of progress and the next F_lim_z draw
+    # (40-70 N) lifts the bucket out of the ground it gained (marble chips' failed episodes).
+    stall_latched: bool = False
+    # Chance of a downward v_z in a stalled step (below the back-off force); None: `down_probability`.
+    stall_down_probability: float | None = None
 
     def __post_init__(self) -> None:
         if self.stall_window_steps < 0:
             raise ValueError(f"ScriptedRules.stall_window_steps={self.stall_window_steps}: give 0 (off) or more steps.")
+        for name in ("down_probability", "stall_down_probability", "back_off_probability", "rotate_probability"):
+            if getattr(self, name) is not None and not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"ScriptedRules.{name}={getattr(self, name)} is not a probability: give a value in [0, 1].")
         for name, index in (("stall_F_lim_z_N", 7), ("stall_a_lim_rad", 5), ("stall_d_lim_x_m", 2)):
             low, high = getattr(self, name)
             if not PARAMETER_LOW[index] <= low <= high <= PARAMETER_HIGH[index]:
@@ -88,6 +99,7 @@ class Scripted:
         self._sweep_left = 0
         self._step = 0
         self._mark_depth, self._mark_step = 0.0, 0
+        self._latched = False
 
     def reset(self, rng: np.random.Generator) -> None:
         self.rng = rng
@@ -95,6 +107,7 @@ class Scripted:
         self._sweep_left = int(rng.integers(*self.rules.sweep_segment_steps, endpoint=True))
         self._step = 0
         self._mark_depth, self._mark_step = 0.0, 0  # the stall rule's last progress
+        self._latched = False
 
     def track_stall(self, obs: np.ndarray) -> bool:
         """Record this step's depth; whether the bucket is now stalled (never with the rule off)."""
@@ -103,7 +116,9 @@ class Scripted:
         depth = -float(obs[1])
         if depth >= self._mark_depth + r.stall_progress_m:
             self._mark_depth, self._mark_step = depth, self._step
-        return r.stall_window_steps > 0 and self._step - self._mark_step >= r.stall_window_steps
+        stalled = r.stall_window_steps > 0 and self._step - self._mark_step >= r.stall_window_steps
+        self._latched = r.stall_latched and (self._latched or stalled)
+        return stalled or self._latched
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         r, rng = self.rules, self.rng
@@ -121,7 +136,9 @@ class Scripted:
             p[5] = rng.uniform(*r.stall_a_lim_rad)
             p[2] = rng.uniform(*r.stall_d_lim_x_m)
         fz = float(obs[7])
-        p_down = 1.0 - r.back_off_probability if fz > r.back_off_force_N else r.down_probability
+        p_down = (1.0 - r.back_off_probability if fz > r.back_off_force_N
+                  else r.stall_down_probability if stalled and r.stall_down_probability is not None
+                  else r.down_probability)
         p[6] = -abs(p[6]) if rng.random() < p_down else abs(p[6])
         return params_to_action(p).astype(np.float32)
 
