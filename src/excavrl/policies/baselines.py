@@ -64,8 +64,9 @@ class ScriptedRules:
         if self.stall_window_steps < 0:
             raise ValueError(f"ScriptedRules.stall_window_steps={self.stall_window_steps}: give 0 (off) or more steps.")
         for name in ("down_probability", "stall_down_probability", "back_off_probability", "rotate_probability"):
-            if getattr(self, name) is not None and not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"ScriptedRules.{name}={getattr(self, name)} is not a probability: give a value in [0, 1].")
+            value = getattr(self, name)
+            if value is not None and not 0.0 <= value <= 1.0:
+                raise ValueError(f"ScriptedRules.{name}={value} is not a probability: give a value in [0, 1].")
         for name, index in (("stall_F_lim_z_N", 7), ("stall_a_lim_rad", 5), ("stall_d_lim_x_m", 2)):
             low, high = getattr(self, name)
             if not PARAMETER_LOW[index] <= low <= high <= PARAMETER_HIGH[index]:
