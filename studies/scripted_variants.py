@@ -17,9 +17,10 @@ The bar a variant must clear to replace today's rules was set before any full ru
 testbed issue's item 4: on every training terrain, success >= 0.8 and jam rate <= 0.1 over
 check-sim's 20 seeds, with fragmented rocks still the hardest terrain by return. The stall
 rule (demonstrator v3) cleared it against v2 (`docs/data.md`, "Scripted demonstrator v3";
-`docs/results/scripted-variants/`); the default variant is now v2's rules without it.
-Demonstrator v4's candidates were screened on other seeds (`--first-seed 2100`, other training
-beds) before the one chosen met the bar on check-sim's (`docs/data.md`, "Scripted demonstrator v4").
+`docs/results/scripted-variants/`). Demonstrator v4 (the stall mode latched, no voluntary
+step up in it) was screened on other seeds (`--first-seed 2100`, other training beds) before
+it met the bar on check-sim's (`docs/data.md`, "Scripted demonstrator v4";
+`docs/results/scripted-variants-v4/`). The default variant is today's rules without the stall rule.
 """
 
 from __future__ import annotations

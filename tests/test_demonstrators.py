@@ -97,7 +97,8 @@ def _actions(rules, depths):
 def test_the_stall_rule_leaves_a_progressing_episode_alone_and_works_a_stalled_bucket_loose():
     from excavrl.policies.baselines import ScriptedRules
 
-    off, on = ScriptedRules(stall_window_steps=0), ScriptedRules(stall_window_steps=10)
+    v3 = {"stall_latched": False, "stall_down_probability": None}  # the stall rule as v3 had it
+    off, on = ScriptedRules(stall_window_steps=0, **v3), ScriptedRules(stall_window_steps=10, **v3)
     deeper = np.arange(40) * 0.004  # 4 mm per step: never stalled
     assert np.array_equal(_actions(off, deeper), _actions(on, deeper))
     stuck = np.r_[np.arange(5) * 0.004, np.full(35, 0.016)]  # deepest at step 5, then no progress
@@ -143,10 +144,10 @@ def test_a_latched_stall_holds_after_progress_and_a_stalled_bucket_may_be_kept_f
         return out
 
     depths = np.r_[np.full(12, 0.016), 0.02, 0.024, 0.028]  # stalled from step 11, then progress
-    assert states(ScriptedRules(), depths) == [False] * 10 + [True] * 2 + [False] * 3
-    assert states(ScriptedRules(stall_latched=True), depths) == [False] * 10 + [True] * 5
+    assert states(ScriptedRules(stall_latched=False), depths) == [False] * 10 + [True] * 2 + [False] * 3
+    assert states(ScriptedRules(), depths) == [False] * 10 + [True] * 5  # v4 latches
     stuck = np.r_[np.arange(5) * 0.004, np.full(60, 0.016)]
-    free, down = _actions(ScriptedRules(), stuck), _actions(ScriptedRules(stall_down_probability=1.0), stuck)
+    free, down = _actions(ScriptedRules(stall_down_probability=None), stuck), _actions(ScriptedRules(), stuck)
     assert (free[15:, 6] > 0).any() and (down[15:, 6] < 0).all()  # F_z 10 N: under the back-off force
     assert np.array_equal(free[:14], down[:14])  # before the stall the rule changes no draw
     with pytest.raises(ValueError, match="stall_down_probability"):

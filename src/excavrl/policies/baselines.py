@@ -51,14 +51,15 @@ class ScriptedRules:
     stall_F_lim_z_N: tuple[float, float] = (60.0, 70.0)
     stall_a_lim_rad: tuple[float, float] = (0.15, 0.2)
     stall_d_lim_x_m: tuple[float, float] = (0.0225, 0.03)
-    # v4 candidates (off by default, so v3's episodes are unchanged draw for draw).
-    # `stall_latched`: once stalled, stay in the stall mode for the rest of the episode. Why:
-    # the bed's resistance grows with depth, so a force cap that stalled at one depth stalls
-    # deeper too; in v3 the mode ends after 3 mm of progress and the next F_lim_z draw
-    # (40-70 N) lifts the bucket out of the ground it gained (marble chips' failed episodes).
-    stall_latched: bool = False
-    # Chance of a downward v_z in a stalled step (below the back-off force); None: `down_probability`.
-    stall_down_probability: float | None = None
+    # v4: once stalled, stay in the stall mode for the rest of the episode (v3: False, the mode
+    # ended after `stall_progress_m`). Why: the bed's resistance grows with depth, so a force cap
+    # that stalled at one depth stalls deeper too; in v3 the next F_lim_z draw (40-70 N) lifted
+    # the bucket out of the ground the stall mode had gained (marble chips' failed episodes).
+    stall_latched: bool = True
+    # v4: the chance of a downward v_z in a stalled step below the back-off force: a stalled bucket
+    # takes no voluntary step up (the lift and the back-off rule still lift it). None: `down_probability`
+    # (v3). Both v4 fields were screened on other seeds and confirmed on check-sim's (docs/data.md).
+    stall_down_probability: float | None = 1.0
 
     def __post_init__(self) -> None:
         if self.stall_window_steps < 0:
@@ -83,15 +84,17 @@ class Scripted:
     when it backs off with probability `back_off_probability`; (2) the sweep keeps one
     direction for a random 3-8 steps so it really sweeps; (3) it rotates in half the
     steps. Safe (the primitives' limits do the rest) but slow and erratic: sub-optimal.
-    A fourth rule works a stalled bucket loose (`ScriptedRules.stall_window_steps`).
+    A fourth rule works a stalled bucket loose for the rest of the episode, pushing at the top
+    of Table 1's force range and never stepping up on its own (`ScriptedRules.stall_window_steps`).
     """
 
     name = "scripted"
     raw_velocity = False
     # Bump when the rules change: a collection never mixes two versions.
     # v1: back-off at 45 N (0.6 of a 75 N halt); v2: at 60 N (0.6 of the 100 N halt);
-    # v3: the stall rule (studies/scripted_variants.py; docs/data.md, "Scripted demonstrator v3").
-    version = 3
+    # v3: the stall rule (studies/scripted_variants.py; docs/data.md, "Scripted demonstrator v3");
+    # v4: the stall mode latched, no voluntary step up in it (docs/data.md, "Scripted demonstrator v4").
+    version = 4
 
     def __init__(self, rules: ScriptedRules = ScriptedRules()):
         self.rules = rules
