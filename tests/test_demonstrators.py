@@ -94,6 +94,20 @@ def _actions(rules, depths):
     return np.array(out)
 
 
+def _stall_states(rules, depths):
+    """Whether the scripted demonstrator counts itself stalled after each of these depths."""
+    from excavrl.policies.baselines import Scripted
+
+    policy = Scripted(rules)
+    policy.reset(np.random.default_rng(0))
+    obs = np.zeros(9)
+    out = []
+    for d in depths:
+        obs[1] = -d
+        out.append(policy.track_stall(obs))
+    return out
+
+
 def test_the_stall_rule_leaves_a_progressing_episode_alone_and_works_a_stalled_bucket_loose():
     from excavrl.policies.baselines import ScriptedRules
 
@@ -109,15 +123,7 @@ def test_the_stall_rule_leaves_a_progressing_episode_alone_and_works_a_stalled_b
     assert (stalled[:, 3] != 0.0).all()  # rotates in every step
     assert (a_off[14:, 3] == 0.0).any() and (a_off[14:, 7] < 60.0).any()
 
-    from excavrl.policies.baselines import Scripted
-
-    policy = Scripted(on)
-    policy.reset(np.random.default_rng(0))
-    obs = np.zeros(9)
-    states = []
-    for d in np.r_[np.full(12, 0.016), 0.018, 0.02, 0.02]:  # stalled; 2 mm is not progress, 4 mm is
-        obs[1] = -d
-        states.append(policy.track_stall(obs))
+    states = _stall_states(on, np.r_[np.full(12, 0.016), 0.018, 0.02, 0.02])  # 2 mm is not progress, 4 mm is
     assert states == [False] * 10 + [True] * 3 + [False] * 2  # progress at step 1, stalled from step 11
 
 
@@ -131,21 +137,11 @@ def test_stall_rule_ranges_outside_table_1_are_refused():
 
 
 def test_a_latched_stall_holds_after_progress_and_a_stalled_bucket_may_be_kept_from_stepping_up():
-    from excavrl.policies.baselines import Scripted, ScriptedRules
-
-    def states(rules, depths):
-        policy = Scripted(rules)
-        policy.reset(np.random.default_rng(0))
-        obs = np.zeros(9)
-        out = []
-        for d in depths:
-            obs[1] = -d
-            out.append(policy.track_stall(obs))
-        return out
+    from excavrl.policies.baselines import ScriptedRules
 
     depths = np.r_[np.full(12, 0.016), 0.02, 0.024, 0.028]  # stalled from step 11, then progress
-    assert states(ScriptedRules(stall_latched=False), depths) == [False] * 10 + [True] * 2 + [False] * 3
-    assert states(ScriptedRules(), depths) == [False] * 10 + [True] * 5  # v4 latches
+    assert _stall_states(ScriptedRules(stall_latched=False), depths) == [False] * 10 + [True] * 2 + [False] * 3
+    assert _stall_states(ScriptedRules(), depths) == [False] * 10 + [True] * 5  # v4 latches
     stuck = np.r_[np.arange(5) * 0.004, np.full(60, 0.016)]
     free, down = _actions(ScriptedRules(stall_down_probability=None), stuck), _actions(ScriptedRules(), stuck)
     assert (free[15:, 6] > 0).any() and (down[15:, 6] < 0).all()  # F_z 10 N: under the back-off force
