@@ -79,10 +79,9 @@ def test_compare_sources_resumes_from_its_episode_log_and_extends_it(tmp_path):
     assert all(e["return"] != 99.0 for e in third["episodes"])
 
 
-def _actions(rules, depths):
-    """The scripted demonstrator's parameters for observations at these depths (F_z 10 N)."""
+def _drive(rules, depths, read):
+    """What `read(policy, obs)` gives at each step of observations at these depths (F_z 10 N)."""
     from excavrl.policies.baselines import Scripted
-    from excavrl.primitives import action_to_params
 
     policy = Scripted(rules)
     policy.reset(np.random.default_rng(7))
@@ -90,22 +89,20 @@ def _actions(rules, depths):
     out = []
     for d in depths:
         obs[1], obs[7] = -d, 10.0
-        out.append(action_to_params(policy.act(obs.copy())))
-    return np.array(out)
+        out.append(read(policy, obs.copy()))
+    return out
+
+
+def _actions(rules, depths):
+    """The scripted demonstrator's parameters for observations at these depths."""
+    from excavrl.primitives import action_to_params
+
+    return np.array(_drive(rules, depths, lambda policy, obs: action_to_params(policy.act(obs))))
 
 
 def _stall_states(rules, depths):
     """Whether the scripted demonstrator counts itself stalled after each of these depths."""
-    from excavrl.policies.baselines import Scripted
-
-    policy = Scripted(rules)
-    policy.reset(np.random.default_rng(0))
-    obs = np.zeros(9)
-    out = []
-    for d in depths:
-        obs[1] = -d
-        out.append(policy.track_stall(obs))
-    return out
+    return _drive(rules, depths, lambda policy, obs: policy.track_stall(obs))
 
 
 def test_the_stall_rule_leaves_a_progressing_episode_alone_and_works_a_stalled_bucket_loose():
