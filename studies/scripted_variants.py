@@ -20,7 +20,10 @@ rule (demonstrator v3) cleared it against v2 (`docs/data.md`, "Scripted demonstr
 `docs/results/scripted-variants/`). Demonstrator v4 (the stall mode latched, no voluntary
 step up in it) was screened on other seeds (`--first-seed 2100`, other training beds) before
 it met the bar on check-sim's (`docs/data.md`, "Scripted demonstrator v4";
-`docs/results/scripted-variants-v4/`). The default variant is today's rules without the stall rule.
+`docs/results/scripted-variants-v4/`); its plan kept success and jams as the bar and only
+reports the rocks' rank, which MuJoCo 4.1.0 had already changed for v3 (a demonstrator
+chosen to restore it would be tuned to a claim). The default variant is today's rules
+without the stall rule.
 """
 
 from __future__ import annotations

@@ -140,9 +140,12 @@ class Scripted:
             p[5] = rng.uniform(*r.stall_a_lim_rad)
             p[2] = rng.uniform(*r.stall_d_lim_x_m)
         fz = float(obs[7])
-        p_down = (1.0 - r.back_off_probability if fz > r.back_off_force_N
-                  else r.stall_down_probability if stalled and r.stall_down_probability is not None
-                  else r.down_probability)
+        if fz > r.back_off_force_N:
+            p_down = 1.0 - r.back_off_probability
+        elif stalled and r.stall_down_probability is not None:
+            p_down = r.stall_down_probability
+        else:
+            p_down = r.down_probability
         p[6] = -abs(p[6]) if rng.random() < p_down else abs(p[6])
         return params_to_action(p).astype(np.float32)
 
