@@ -62,19 +62,21 @@ register(TerrainSpec(
     description="Rounded river pebbles (capsules), heavy, moderately rough",
     model="particles",
     shape="capsule",
-    size_range_m=(0.020, 0.026),  # coarse-grained x ~2.9 from 6-10 mm
+    # Coarse-grained x ~3.3 from 6-10 mm: at 20-26 mm the bed held 230 dynamic capsules and
+    # 776 contacts (0.86x real time); 23-30 mm, 170 and 537 (1.22x; docs/physics.md, Speed).
+    size_range_m=(0.023, 0.030),
     aspect_range=(0.65, 0.9),  # diameter / length: rounded, slightly elongated
     density_kg_m3=2650.0,  # quartz
     friction=0.5,  # wet/dry rounded gravel, 0.4-0.6
     # Real pebbles are not smooth capsules: rolling resistance stands in for their shape
-    # (~0.2 x the 8-10 mm radius). A plunge jammed 1 of 5 times without it, 4 of 5 with it
+    # (~0.2 x the 9-11 mm radius). A plunge jammed 1 of 5 times without it, 4 of 5 with it
     # on the same seeds (8 of 20 in check-sim; docs/physics.md), at about half the speed.
-    rolling_friction_m=0.002,
+    rolling_friction_m=0.0023,
     solref_timeconst_s=0.006,  # 3 physics steps of 2 ms: a still capsule pile stays at rest
     physical_size_range_m=(0.006, 0.010),
     sources="Density: quartz 2650 kg/m^3; friction: gravel-on-gravel 0.4-0.6; rolling "
             "resistance for shape: Wensrich & Katterfeld, Powder Technol. 2012 (mu_r 0.1-0.3).",
-    spec_version=3,  # v3: 6 ms contacts for the 2 ms physics step (v2: 4 ms)
+    spec_version=4,  # v4: 23-30 mm (v3: 20-26 mm; v2: 4 ms contacts)
 ))
 
 register(TerrainSpec(
@@ -102,7 +104,9 @@ register(TerrainSpec(
     description="Long thin bark strips (flat boxes), light, very rough, interlocking",
     model="particles",
     shape="box",
-    size_range_m=(0.035, 0.055),  # length; 20-50 mm real
+    # Length, coarse-grained from 20-50 mm: at 35-55 mm the bed held 266 dynamic strips and
+    # 1404 contacts (0.73x real time); 47-74 mm, 168 and 836 (1.21x; docs/physics.md, Speed).
+    size_range_m=(0.047, 0.074),
     aspect_range=(0.25, 0.4),  # width / length
     flatness_range=(0.17, 0.24),  # thickness / length (coarse-grained: >= 6 mm for stability)
     density_kg_m3=650.0,  # wet bark solid density 500-800
@@ -110,6 +114,7 @@ register(TerrainSpec(
     solref_timeconst_s=0.008,  # 4 physics steps of 2 ms (light thin strips: unstable when stiffer)
     rotational_inertia_scale=2.0,  # light strips spun up to 37 rad/s in plunges at 1x
     physical_size_range_m=(0.020, 0.050),
+    spec_version=2,  # v2: 47-74 mm strips (v1: 35-55 mm)
     sources="Bark density 500-800 kg/m^3 (USDA Wood Handbook); friction 0.6-0.9.",
 ))
 
