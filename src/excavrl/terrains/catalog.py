@@ -111,10 +111,12 @@ register(TerrainSpec(
     flatness_range=(0.17, 0.24),  # thickness / length (coarse-grained: >= 6 mm for stability)
     density_kg_m3=650.0,  # wet bark solid density 500-800
     friction=0.85,  # fibrous bark 0.6-0.9
-    solref_timeconst_s=0.008,  # 4 physics steps of 2 ms (light thin strips: unstable when stiffer)
+    # 6 physics steps of 2 ms: at 8 ms the 47-74 mm strips of a still bed rattle (99th
+    # percentile 349 mm/s, 64 rad/s after 0.5 s); at 12 ms 21 mm/s, 3 rad/s (docs/physics.md).
+    solref_timeconst_s=0.012,
     rotational_inertia_scale=2.0,  # light strips spun up to 37 rad/s in plunges at 1x
     physical_size_range_m=(0.020, 0.050),
-    spec_version=2,  # v2: 47-74 mm strips (v1: 35-55 mm)
+    spec_version=2,  # v2: 47-74 mm strips, 12 ms contacts (v1: 35-55 mm, 8 ms)
     sources="Bark density 500-800 kg/m^3 (USDA Wood Handbook); friction 0.6-0.9.",
 ))
 
