@@ -348,8 +348,8 @@ def z_demo_projection(results: dict, path: str | Path) -> Path:
                    edgecolor="black", linewidth=0.4)
     acc, products, k = z.get("probe_accuracy"), z.get("products_probe_accuracy"), z.get("products_k")
     probe = "not measured" if acc is None else f"{acc:.2f} from one demo"
-    if products is not None:
-        probe += f", {products:.2f} from products of K = {k} (as the policy sees it)"
+    if products is not None:  # its own line: one line of both overran the 6-inch figure
+        probe += f",\n{products:.2f} from products of K = {k} (as the policy sees it)"
     ax.set_title(f"z_demo of {len(proj)} demonstration subsets, first two principal components\n"
                  f"terrain probe accuracy: {probe}", fontsize=9)
     ax.set_xlabel(f"PC1 ({_percent(frac[0])} of variance, dimensionless)")
