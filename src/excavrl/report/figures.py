@@ -423,11 +423,12 @@ def z_demo_separation(results: dict, path: str | Path) -> Path:
     ax.set_yticks(range(len(names)), [terrain_label(n) + ("" if sep[n]["training"] else "\n(held out)")
                                        for n in names])
     ax.invert_yaxis()
-    ax.set_xlabel("distance in z_demo / the training terrains' spread (RMS distance to own centroid)")
+    ax.set_xlabel("distance in z_demo / the training terrains' spread\n(RMS distance to own centroid)")
     ax.set_title("Does each demo's z_demo lie apart from the other terrains' clusters?\n"
                  "one point per demo; dashed: one spread", fontsize=9)
     ax.grid(alpha=0.3, axis="x")
-    ax.legend(fontsize="small", loc="lower right")
+    # Below the axes: inside, it covered the held-out terrain's median.
+    fig.legend(*ax.get_legend_handles_labels(), fontsize="small", loc="outside lower center", ncol=2)
     return _save(fig, path)
 
 
