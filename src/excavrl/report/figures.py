@@ -253,7 +253,7 @@ def curve_panels(curves: dict[str, dict[str, np.ndarray]]) -> tuple[list[tuple[s
 def training_curves(results: dict, out_dir: str | Path, path: str | Path, notes: list[str] | None = None) -> Path:
     """Small multiples: one row per (method, trained loss), one column per terrain; in each
     panel every training seed's smoothed curve as a thin line (its raw values fainter)."""
-    from matplotlib.ticker import NullFormatter
+    from matplotlib.ticker import MaxNLocator, NullFormatter
 
     curves: dict[str, dict[str, np.ndarray]] = {}
     for name, rel in results["training_curves"].items():
@@ -268,8 +268,14 @@ def training_curves(results: dict, out_dir: str | Path, path: str | Path, notes:
     rows, columns = curve_panels(curves)
     if not rows:
         raise FigureSkipped("the training-curve CSVs have no column besides 'step'")
+    # The shared trainings (the encoders, on no one terrain, and the general policy on "all")
+    # in one column, the first: their rows then start at the left edge like every other row.
+    def column(name: str) -> tuple[str, str]:
+        kind, terrain = _curve_group(name)
+        return kind, terrain or "all"
+
     order = {t: i for i, t in enumerate(_terrains(results))}
-    cols = sorted(columns, key=lambda t: order.get(t, len(order)))
+    cols = sorted(dict.fromkeys(t or "all" for t in columns), key=lambda t: order.get(t, -1))
     # A fixed grid, not the constrained layout: its solver takes tens of seconds on a grid
     # of this size, and the panels' sizes are known.
     width = 2.3 * len(cols) + 1.0
@@ -288,7 +294,7 @@ def training_curves(results: dict, out_dir: str | Path, path: str | Path, notes:
         labelled = False  # the row's leftmost drawn panel carries the method and loss
         for j, terrain in enumerate(cols):
             ax = axes[i, j]
-            runs = [c for name, c in curves.items() if _curve_group(name) == (kind, terrain) and loss in c]
+            runs = [c for name, c in curves.items() if column(name) == (kind, terrain) and loss in c]
             if not runs:
                 ax.axis("off")
                 continue
@@ -302,9 +308,10 @@ def training_curves(results: dict, out_dir: str | Path, path: str | Path, notes:
                 ax.set_yscale("log")
                 ax.yaxis.set_minor_formatter(NullFormatter())
             ax.tick_params(labelsize=6, which="both")
+            ax.xaxis.set_major_locator(MaxNLocator(nbins=3))  # fine-tuning's 5-digit steps overlapped
             ax.grid(alpha=0.3)
             if terrain not in titled:
-                ax.set_title(terrain_label(terrain) if terrain else kind, fontsize=8)
+                ax.set_title("all training terrains" if terrain == "all" else terrain_label(terrain), fontsize=8)
                 titled.add(terrain)
             if not labelled:
                 ax.set_ylabel(f"{method_label(kind) if kind in METHOD_COLOURS else kind}\n{loss}", fontsize=7)
