@@ -63,7 +63,7 @@ register(TerrainSpec(
     model="particles",
     shape="capsule",
     # Coarse-grained x ~3.3 from 6-10 mm: at 20-26 mm the bed held 230 dynamic capsules and
-    # 776 contacts (0.86x real time); 23-30 mm, 170 and 537 (1.22x; docs/physics.md, Speed).
+    # 776 contacts (0.85x real time); 23-30 mm, 170 and 537 (1.19x; docs/physics.md, Speed).
     size_range_m=(0.023, 0.030),
     aspect_range=(0.65, 0.9),  # diameter / length: rounded, slightly elongated
     density_kg_m3=2650.0,  # quartz
@@ -105,7 +105,7 @@ register(TerrainSpec(
     model="particles",
     shape="box",
     # Length, coarse-grained from 20-50 mm: at 35-55 mm the bed held 266 dynamic strips and
-    # 1404 contacts (0.73x real time); 47-74 mm, 168 and 836 (1.21x; docs/physics.md, Speed).
+    # 1404 contacts (0.66x real time); 47-74 mm, 172 and 909 (1.12x; docs/physics.md, Speed).
     size_range_m=(0.047, 0.074),
     aspect_range=(0.25, 0.4),  # width / length
     flatness_range=(0.17, 0.24),  # thickness / length (coarse-grained: >= 6 mm for stability)
