@@ -265,17 +265,16 @@ def training_curves(results: dict, out_dir: str | Path, path: str | Path, notes:
     if not curves:
         raise FigureSkipped("no readable training-curve CSV" + ("" if results["training_curves"]
                                                                  else " (results['training_curves'] is empty)"))
-    rows, columns = curve_panels(curves)
+    rows, _ = curve_panels(curves)
     if not rows:
         raise FigureSkipped("the training-curve CSVs have no column besides 'step'")
-    # The shared trainings (the encoders, on no one terrain, and the general policy on "all")
-    # in one column, the first: their rows then start at the left edge like every other row.
-    def column(name: str) -> tuple[str, str]:
-        kind, terrain = _curve_group(name)
-        return kind, terrain or "all"
-
+    # Each curve's (kind, column). The shared trainings (the encoders, on no one terrain, and
+    # the general policy on "all") share the first column: their rows then start at the left
+    # edge like every other row.
+    panel = {name: (kind, terrain or "all") for name, (kind, terrain) in
+             ((name, _curve_group(name)) for name in curves)}
     order = {t: i for i, t in enumerate(_terrains(results))}
-    cols = sorted(dict.fromkeys(t or "all" for t in columns), key=lambda t: order.get(t, -1))
+    cols = sorted(dict.fromkeys(col for _, col in panel.values()), key=lambda t: order.get(t, -1))
     # A fixed grid, not the constrained layout: its solver takes tens of seconds on a grid
     # of this size, and the panels' sizes are known.
     width = 2.3 * len(cols) + 1.0
@@ -294,7 +293,7 @@ def training_curves(results: dict, out_dir: str | Path, path: str | Path, notes:
         labelled = False  # the row's leftmost drawn panel carries the method and loss
         for j, terrain in enumerate(cols):
             ax = axes[i, j]
-            runs = [c for name, c in curves.items() if column(name) == (kind, terrain) and loss in c]
+            runs = [c for name, c in curves.items() if panel[name] == (kind, terrain) and loss in c]
             if not runs:
                 ax.axis("off")
                 continue
