@@ -86,6 +86,14 @@ def test_tree_memory_counts_a_grandchild_that_getrusage_would_miss():
     assert memory.stop() == peak  # stopping twice keeps the peak
 
 
+def test_tree_memory_waits_long_enough_that_sampling_stays_under_its_share_of_a_core():
+    from excavrl.runtime.provenance import sampling_wait
+
+    assert sampling_wait(0.001, 0.5, 0.01) == 0.5  # a cheap sample: the floor
+    assert sampling_wait(0.085, 0.5, 0.01) == pytest.approx(8.5)  # 85 ms of CPU at most 1% of a core
+    assert sampling_wait(0.085, 0.5, 0.05) == pytest.approx(1.7)
+
+
 def test_versions_name_the_package_version_written_once():
     import tomllib
     from pathlib import Path

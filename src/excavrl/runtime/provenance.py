@@ -7,6 +7,7 @@ import os
 import platform
 import subprocess
 import threading
+import time
 from importlib import metadata
 from pathlib import Path
 
@@ -113,20 +114,27 @@ class TreeMemory:
     The pipeline's workers are grandchildren (forkserver), which `getrusage` does not see,
     and several run at once. Each process counts its proportional set size (PSS: a page
     shared by n processes counts 1/n, so forked workers' shared pages are not counted
-    twice; RSS where the kernel gives no PSS). A daemon thread samples `/proc` every
-    `interval_s` (0.5 s: a job holds its memory for seconds to minutes, and one sample costs
-    ~3 ms here); `stop()` returns the peak, or None where `/proc` is not available.
+    twice; RSS where the kernel gives no PSS). A daemon thread samples `/proc`. The kernel
+    walks a process's page tables for its PSS, so a sample's cost grows with the memory
+    it counts: 85 ms of CPU for the paper preset's 2.1 GB tree (2 cores of an AMD EPYC),
+    which at a fixed 0.5 s would take 17% of a core from the run it measures. So the thread
+    waits `sampling_wait` between samples: at least `interval_s` (0.5 s), and long enough
+    that sampling takes at most `max_overhead` of a core (a job holds its memory for
+    seconds to minutes). `stop()` returns the peak, or None where `/proc` is not available.
     """
 
-    def __init__(self, interval_s: float = 0.5):
+    def __init__(self, interval_s: float = 0.5, max_overhead: float = 0.01):
         self.peak_bytes = _tree_memory_bytes()
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._sample, args=(interval_s,), daemon=True)
+        self._thread = threading.Thread(target=self._sample, args=(interval_s, max_overhead), daemon=True)
         self._thread.start()
 
-    def _sample(self, interval_s: float) -> None:
-        while not self._stop.wait(interval_s):
+    def _sample(self, interval_s: float, max_overhead: float) -> None:
+        wait = interval_s
+        while not self._stop.wait(wait):
+            t0 = time.thread_time()
             now = _tree_memory_bytes()
+            wait = sampling_wait(time.thread_time() - t0, interval_s, max_overhead)
             if now is not None:
                 self.peak_bytes = max(self.peak_bytes or 0, now)
 
@@ -137,6 +145,12 @@ class TreeMemory:
         if now is not None:
             self.peak_bytes = max(self.peak_bytes or 0, now)
         return None if self.peak_bytes is None else self.peak_bytes / 2**20
+
+
+def sampling_wait(sample_cpu_s: float, interval_s: float, max_overhead: float) -> float:
+    """Seconds to wait after a sample that cost `sample_cpu_s` of CPU, so that sampling takes
+    at most `max_overhead` of a core, and never less than `interval_s`."""
+    return max(interval_s, sample_cpu_s / max_overhead)
 
 
 def _tree_memory_bytes(root: int | None = None) -> int | None:
