@@ -56,6 +56,20 @@ def test_a_stage_is_its_serial_part_plus_each_maps_overhead_and_schedule(tmp_pat
     assert cores["stages"]["policies"]["predicted_s"] == {"1": 8.0, "4": 4.0}
 
 
+def test_the_fixed_action_search_runs_beside_the_encoders_on_the_workers_they_leave(tmp_path):
+    out = _run(tmp_path, {
+        "fixed_action": _record(6.0, [_map([1.0] * 6, [1.0] * 6, 6.0, workers=1)], workers=1),
+        # one training of one CPU in a process of its own, 1 s of it in the driver
+        "encoders": _record(8.0, [_map([7.0], [7.0], 7.0, workers=1)]),
+        "ablations": _record(3.0, []),
+    })
+    plan = plan_run(out, (1, 2, 3), "cpu")
+    assert plan["stages"]["ablations"]["predicted_s"]["2"] == 3.0  # a stage of the pipeline like the others
+    assert plan["predicted_total_s"]["1"] == 6 + 8 + 3  # no worker to spare: one after the other
+    assert plan["predicted_total_s"]["2"] == max(8, 6) + 3  # the search on the one worker left
+    assert plan["predicted_total_s"]["3"] == max(8, 3) + 3  # on two
+
+
 def test_the_plan_names_resumed_stages_and_refuses_what_it_cannot_read(tmp_path):
     with pytest.raises(ValueError, match="holds no stage records.*run `excavrl reproduce"):
         plan_run(tmp_path / "none")

@@ -540,3 +540,25 @@ def test_evaluation_beds_settle_in_the_background_only_with_a_free_core(tmp_path
     assert started == [(rp.settle_strips, ([("wood", 3)],), True)]
     monkeypatch.setattr(rp, "uncached_strips", lambda eps, split: [])
     assert Pipeline(cfg, tmp_path, workers=2, log=lambda m: None)._settle_evaluation_beds_meanwhile() is None
+
+
+def test_the_encoders_train_beside_the_fixed_action_search_to_the_same_bytes(tmp_path):
+    """On two workers the encoders train in a process of their own while the search runs on the
+    other worker; on one, one after the other. The same encoders and search either way, and each
+    stage's record holds its own maps only (the cost model reads them)."""
+    stages = {}
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        pipe = Pipeline(preset("tiny"), out, workers=workers, log=lambda m: None)
+        pipe.data()
+        pipe._encoders_beside_fixed_action()
+        stages[workers] = {n: json.loads((out / "stages" / f"{n}.json").read_text()) for n in ("encoders",
+                                                                                               "fixed_action")}
+    for rel in ("encoders/encoders/model.safetensors", "encoders/diagnostics.json", "fixed_action/episodes.jsonl"):
+        assert (tmp_path / "w1" / rel).read_bytes() == (tmp_path / "w2" / rel).read_bytes(), rel
+    assert stages[1]["fixed_action"]["outputs"] == stages[2]["fixed_action"]["outputs"]
+    assert [m["description"] for m in stages[2]["encoders"]["maps"]] == ["encoders"]  # in a worker process
+    assert stages[2]["encoders"]["maps"][0]["task_cpu_s"][0] > 0
+    assert [m["description"] for m in stages[2]["fixed_action"]["maps"]] == ["fixed-action search"]
+    assert stages[2]["fixed_action"]["maps"][0]["workers"] == 1  # the worker the encoders leave
+    assert stages[1]["encoders"]["maps"] == []  # in the driver

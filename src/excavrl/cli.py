@@ -266,7 +266,8 @@ def data_compare_sources(
 @app.command()
 def reproduce(
     preset: Annotated[Preset, _opt("quick (minutes) | standard (more data, red mulch unseen) | paper (full scale, "
-                                   "fragmented rocks unseen) | tiny (CI)")] = Preset.quick,
+                                   "fragmented rocks unseen) | ablations (what the encoders and z_demo add, at "
+                                   "the paper's scale) | tiny (CI)")] = Preset.quick,
     out: Annotated[str | None, _opt("Output folder (resumes a run of the same config). Default: runs/<preset>.")]
     = None,
     config: Annotated[str | None, _opt(

@@ -1,5 +1,6 @@
 """The pipeline's jobs, each picklable so a worker process (local or on Ray) runs it alone:
-offline training (`TrainJob`), online fine-tuning (`FinetuneJob`) and a filmstrip; and the
+the encoders' training (`EncoderJob`), offline training (`TrainJob`), online fine-tuning
+(`FinetuneJob`) and a filmstrip; and the
 episodes of a run (`episodes_of`) and of fine-tuning (`online_collector`) they read.
 """
 
@@ -25,6 +26,32 @@ def episodes_of(out: Path, seeds: dict, terrain: str, source: str | None = None)
     sources = DEMO_SOURCES if source is None else (source,)
     return [ep for s in sources for ep in staged_episodes(Path(out) / "data", terrain, s)
             if ep.seed in seeds.get((terrain, s), ())]
+
+
+@dataclass(frozen=True)
+class EncoderJob:
+    """The two sequence VAEs on a run's training terrains, picklable: the worker loads the episodes itself."""
+
+    out: str
+    seeds: dict  # (terrain, source) -> episode seeds of this config
+    terrains: tuple[str, ...]
+    dest: str
+    config: dict  # EncoderConfig fields
+    threads: int  # torch threads (ReproduceConfig.torch_threads)
+    progress: bool = False  # a progress bar (off where another stage's bar shares the terminal)
+
+
+def run_encoder_job(job: EncoderJob) -> str:
+    from ..learning import EncoderConfig, train_encoders
+
+    t0 = time.perf_counter()
+    eps = [ep for t in job.terrains for ep in episodes_of(Path(job.out), job.seeds, t)]
+    # On `torch_threads` like every training: on two threads the float sums come in no fixed
+    # order, and two runs of one config gave encoders that differed in the last digits, and a
+    # verdict with them (docs/report.md, "The quick preset").
+    with torch_threads(job.threads):
+        train_encoders(eps, job.dest, EncoderConfig(**job.config), progress=job.progress)
+    return f"encoders on {', '.join(job.terrains)}: {time.perf_counter() - t0:.0f} s"
 
 
 @dataclass(frozen=True)

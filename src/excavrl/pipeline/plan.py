@@ -6,7 +6,10 @@ in submission order, the CPUs each task asked for and how many tasks it ran at o
 model reads them as:
 
     stage(N)  = serial + sum over its maps of [overhead + schedule(tasks, N // cpus)]
-    run(N)    = the stages in the pipeline's order, each waiting for the one before
+    run(N)    = the stages in the pipeline's order, each waiting for the one before, except
+                that the fixed-action search runs beside the encoders on the workers their
+                training leaves: max(encoders(N), fixed_action(N - c)), c the encoders'
+                CPUs, when N > c (`Pipeline._encoders_beside_fixed_action`)
 
 `serial` is the stage's time outside any map (in the driver: the encoders' training,
 dataset syncs, z_demo, the whole report); it does not shrink with N. `schedule` is the greedy list
@@ -31,7 +34,8 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-STAGE_ORDER = ("data", "fixed_action", "encoders", "policies", "finetune", "evaluate", "filmstrips", "report")
+STAGE_ORDER = ("data", "fixed_action", "encoders", "policies", "ablations", "finetune", "evaluate", "filmstrips",
+               "report")
 DEFAULT_WORKERS = (1, 2, 8, 32, 128)
 
 
@@ -58,6 +62,11 @@ class StageCost:
     measured_wall_s: float
     measured_workers: int | None
     resumed: bool
+
+    @property
+    def cpus(self) -> float:
+        """The CPUs its work holds at once: its tasks' (one where it ran in the driver alone)."""
+        return max((m.cpus for m in self.maps), default=1.0)
 
     def seconds(self, workers: int) -> float:
         return self.serial_s + sum(m.seconds(workers) for m in self.maps)
@@ -116,6 +125,17 @@ def stage_costs(out: str | Path, durations: str = "cpu") -> list[StageCost]:
     return costs
 
 
+def run_seconds(costs: list[StageCost], workers: int) -> float:
+    """The run's wall seconds on `workers`: its stages in order, the fixed-action search beside the encoders."""
+    by_name = {c.name: c for c in costs}
+    total = sum(c.seconds(workers) for c in costs)
+    enc, fixed = by_name.get("encoders"), by_name.get("fixed_action")
+    if enc is not None and fixed is not None and workers > enc.cpus:
+        spare = max(1, math.floor(workers - enc.cpus))
+        total += max(enc.seconds(workers), fixed.seconds(spare)) - enc.seconds(workers) - fixed.seconds(workers)
+    return total
+
+
 def _maps(out: Path) -> list[dict]:
     return [m for name in STAGE_ORDER if (p := Path(out) / "stages" / f"{name}.json").exists()
             for m in json.loads(p.read_text()).get("maps", [])]
@@ -137,7 +157,7 @@ def plan_run(out: str | Path, workers: tuple[int, ...] = DEFAULT_WORKERS, durati
             "serial_s": c.serial_s, "tasks": sum(len(m.task_s) for m in c.maps),
             "task_s": sum(sum(m.task_s) for m in c.maps), "floor_s": c.floor_s(),
             "predicted_s": {str(n): c.seconds(n) for n in workers}}
-    total = {str(n): sum(s["predicted_s"][str(n)] for s in stages.values()) for n in workers}
+    total = {str(n): run_seconds(costs, n) for n in workers}
     walls = sum(sum(w or 0.0 for w in m["task_wall_s"]) for m in _maps(out))
     cpus = sum(sum(c or 0.0 for c in m["task_cpu_s"]) for m in _maps(out))
     return {"out": str(out), "durations": durations, "workers": list(workers), "stages": stages,

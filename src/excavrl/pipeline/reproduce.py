@@ -3,10 +3,13 @@
 Stages, in order (each writes under `<out>/<stage>/`):
     data        demonstrations per training terrain (scripted + simulated teleop) and
                 `demo_k` fresh scripted episodes per held-out terrain (its z_demo)
+    fixed_action  the best constant action per training terrain, on training beds;
+                it runs beside the encoders, on the workers their training leaves
     encoders    the two LSTM VAEs on the training terrains' episodes, then frozen (keyed by
                 those episodes only: another held-out terrain does not retrain them)
     policies    BC and IQL per training terrain, and the general IQL policy on all of
                 them, for every training seed
+    ablations   the config's IQL variants (learning.ablations), for every training seed
     finetune    online IQL from each per-terrain policy (on its terrain) and from the
                 general policy (on every terrain, the held-out ones included)
     evaluate    every (terrain, method) cell on the shared evaluation seeds
@@ -29,6 +32,7 @@ import json
 import multiprocessing
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,10 +45,19 @@ from ..learning.ablations import get_ablation, z_demo_donor
 from ..report.tables import METHODS
 from ..runtime.executor import current_executor, record_tasks
 from ..runtime.files import move_aside, read_json_record, short_hash, write_json_atomic
-from ..runtime.parallel import default_workers, run_tasks, torch_threads
+from ..runtime.parallel import default_workers, run_tasks
 from ..runtime.provenance import CPUShare, TreeMemory, code_version, versions
 from .config import ReproduceConfig
-from .jobs import FinetuneJob, TrainJob, episodes_of, filmstrip_job, run_finetune_job, run_train_job
+from .jobs import (
+    EncoderJob,
+    FinetuneJob,
+    TrainJob,
+    episodes_of,
+    filmstrip_job,
+    run_encoder_job,
+    run_finetune_job,
+    run_train_job,
+)
 
 # The evaluation starts this many trials of every cell before the rest of any cell, so a
 # run summarized while it evaluates (`summarize_evaluation`) has every cell measured.
@@ -201,8 +214,10 @@ class Pipeline:
         """This config's episodes of `terrain` (its seeds only), scripted and teleop unless `source`."""
         return episodes_of(self.out, self._seeds, terrain, source)
 
-    def encoders(self) -> dict:
-        from ..learning import EncoderConfig, train_encoders
+    def encoders(self, beside: bool = False) -> dict:
+        """The encoders stage; `beside`: another stage runs meanwhile (`_encoders_beside_fixed_action`),
+        so the training runs in a worker process of its own, without a progress bar."""
+        from ..learning import EncoderConfig
 
         c = self.cfg
         cfg = EncoderConfig(steps=c.encoder_steps, max_demos=c.demo_k, z_demo_dim=c.z_demo_dim,
@@ -211,15 +226,35 @@ class Pipeline:
         key = {"training_data": self.hashes["training_data"], "encoder": dataclasses.asdict(cfg)}
 
         def run(folder: Path) -> dict:
-            eps = [ep for t in c.training_terrains for ep in self.episodes(t)]
-            # On `torch_threads` like every training: on two threads the float sums come in
-            # no fixed order, and two runs of one config gave encoders that differed in the
-            # last digits, and a verdict with them (docs/report.md, "The quick preset").
-            with torch_threads(c.torch_threads):
-                train_encoders(eps, folder, cfg, progress=True)
+            job = EncoderJob(str(self.out), self._seeds, tuple(c.training_terrains), str(folder),
+                             dataclasses.asdict(cfg), c.torch_threads, progress=not beside)
+            if beside:  # one task in a process of its own: the driver's thread only waits for it
+                current_executor().map(run_encoder_job, [job], lambda i, value: None, workers=1,
+                                       cpus=c.torch_threads, start_method="forkserver", fresh_process=True,
+                                       description="encoders")
+            else:
+                run_encoder_job(job)
             return {"path": str(folder / "encoders")}
 
         return self._stage("encoders", key, run, intact=("encoders", "diagnostics.json"))
+
+    def _encoders_beside_fixed_action(self) -> None:
+        """The encoders stage and the fixed-action search at once: both need only the data, and
+        the encoders train on `torch_threads` cores (one by default) for most of a quarter hour
+        of the paper preset, while the search (135 episodes) would otherwise wait for them or
+        leave them a core idle. The search gets the workers the encoders leave; with none to
+        spare, the two run one after the other. Their results do not depend on it."""
+        spare = self.workers - self.cfg.torch_threads
+        if spare < 1:
+            self.fixed_action()
+            self.encoders()
+            return
+        with ThreadPoolExecutor(1, thread_name_prefix="excavrl-encoders") as pool:
+            encoders = pool.submit(self.encoders, True)
+            try:
+                self.fixed_action(workers=spare)
+            finally:
+                encoders.result()  # its error first: the search's (if any) follows once it is done
 
     def policy_dir(self, kind: str, terrain: str | None, seed: int) -> Path:
         stage = "finetune" if kind.endswith("_finetuned") else "policies"
@@ -316,11 +351,13 @@ class Pipeline:
 
         return self._stage("finetune", key, run)
 
-    def fixed_action(self) -> dict:
-        """The best constant action per training terrain, searched on training beds (the baseline of claim 0)."""
+    def fixed_action(self, workers: int | None = None) -> dict:
+        """The best constant action per training terrain, searched on training beds (the baseline of claim 0),
+        on `workers` (default the run's)."""
         from .fixed_action import search
 
         c = self.cfg
+        workers = self.workers if workers is None else workers
         wanted = self.wants("fixed_action")
         key = {"terrains": list(c.training_terrains), "levels": c.fixed_action_levels,
                "episodes": c.fixed_action_episodes, "sim": _sim_key(c.training_terrains), "wanted": wanted}
@@ -329,7 +366,7 @@ class Pipeline:
             if not wanted:
                 return {"search": {}}
             return {"search": search(list(c.training_terrains), c.fixed_action_levels, c.fixed_action_episodes,
-                                     self.workers, folder / "episodes.jsonl")}
+                                     workers, folder / "episodes.jsonl")}
 
         return self._stage("fixed_action", key, run)
 
@@ -518,9 +555,8 @@ class Pipeline:
         write_json_atomic(self.out / "config.json", {"config": self.cfg.to_dict(), "versions": versions()})
         t0 = time.perf_counter()
         self.data()
-        self.fixed_action()
         beds = self._settle_evaluation_beds_meanwhile()
-        self.encoders()
+        self._encoders_beside_fixed_action()
         self.policies()
         self.ablations()
         self.finetune()
@@ -542,11 +578,10 @@ class Pipeline:
         return rep
 
     def _settle_evaluation_beds_meanwhile(self) -> multiprocessing.Process | None:
-        """Start settling the uncached evaluation bed strips in a background process: the
-        encoders train on one thread, so with two or more workers a core is free until the
-        policies train, and the evaluate stage would otherwise settle them first (51 s of the
-        quick preset's evaluation). Only on the local executor, whose workers share this
-        machine's bed cache."""
+        """Start settling the uncached evaluation bed strips in a background process: it runs
+        beside the encoders and the fixed-action search until the policies train, and the
+        evaluate stage would otherwise settle them first (51 s of the quick preset's
+        evaluation). Only on the local executor, whose workers share this machine's bed cache."""
         from .evaluate import eval_seeds
 
         c = self.cfg

@@ -154,22 +154,30 @@ class MapRecord:
                 "task_cpu_s": self.task_cpu_s}
 
 
-_RECORDERS: list[list[MapRecord]] = []
+# Per thread: two stages that run side by side in two threads (the pipeline's encoders
+# beside its fixed-action search) each record only their own maps.
+_RECORDING = threading.local()
+
+
+def _recorders() -> list[list[MapRecord]]:
+    if not hasattr(_RECORDING, "open"):
+        _RECORDING.open = []
+    return _RECORDING.open
 
 
 @contextlib.contextmanager
 def record_tasks() -> Iterator[list[MapRecord]]:
-    """Collect a `MapRecord` of every map run inside the block (the pipeline keeps them per stage)."""
+    """Collect a `MapRecord` of every map this thread runs inside the block (the pipeline keeps them per stage)."""
     records: list[MapRecord] = []
-    _RECORDERS.append(records)
+    _recorders().append(records)
     try:
         yield records
     finally:
-        _RECORDERS.remove(records)
+        _recorders().remove(records)
 
 
 def _publish(record: MapRecord) -> None:
-    for rec in _RECORDERS:
+    for rec in _recorders():
         rec.append(record)
 
 
