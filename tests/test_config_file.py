@@ -121,3 +121,17 @@ def test_every_command_takes_user_terrains_before_it(tmp_path, clean_registry):
     assert [d["name"] for d in json.loads(os.environ[TERRAINS_ENV])] == ["gravel"]  # worker processes too
     bad = CliRunner().invoke(app, ["--spec", str(tmp_path / "none.toml"), "terrains"])
     assert bad.exit_code != 0 and "no such terrain file" in bad.output
+
+
+def test_the_ablations_preset_is_the_paper_preset_with_its_ablations_and_their_policies_only():
+    """So its per-terrain IQL and general policies are the paper preset's, trained the same way."""
+    import dataclasses
+
+    from excavrl.learning.ablations import get_ablation
+    from excavrl.pipeline.config import preset
+
+    paper, ablations = preset("paper"), preset("ablations")
+    differ = {f.name for f in dataclasses.fields(paper) if getattr(paper, f.name) != getattr(ablations, f.name)}
+    assert differ == {"preset", "methods", "ablations"}
+    assert paper.ablations == () and len(ablations.ablations) == 4
+    assert set(ablations.methods) == {get_ablation(name).kind for name in ablations.ablations}
