@@ -224,6 +224,9 @@ def test_tiny_pipeline_end_to_end_resumes_after_an_interruption(tmp_path):
     assert "iql_no_encoders" in results["cells"]["sand"] and (tmp_path / "table4.md").is_file()
     assert set(results["cells"]) == {"sand", "wood_blocks"}
     assert results["cells"]["sand"]["iql"]["n"] == 1 and "general_finetuned" in results["cells"]["wood_blocks"]
+    # The cells `evaluated_cells` names (what `--summarize` expects) are the ones evaluated.
+    evaluated = {(t, m) for t, m, _ in _pipe(tmp_path, []).evaluated_cells()}
+    assert evaluated == {(t, m) for t, row in results["cells"].items() for m in row}
     # Every method of a terrain, the demonstrators included, runs on the same evaluation seeds (paired).
     seeds = {m: [t["seed"] for t in cell["trials"]] for m, cell in results["cells"]["sand"].items()}
     assert {"vertical_downward", "fixed_action", "demos_scripted", "demos_teleop", "bc", "iql"} <= set(seeds)
@@ -505,11 +508,12 @@ def test_summarize_evaluation_places_logged_trials_in_their_cells_while_a_run_ev
     assert cells["sand"]["iql"]["n"] == 1 and cells["sand"]["iql"]["return_mean"] == -2.0
     assert cells["wood_blocks"]["demos_scripted"]["n"] == 1
     assert list(cells["sand"]) == ["vertical_downward", "iql"]  # in the tables' method order
-    # tiny: sand (vd, 2 demonstrators, 5 learned methods x 1 seed) + wood blocks (vd, general x2), 2 trials each
-    assert summary["trials"] == 4 and summary["trials_expected"] == 2 * (8 + 3)
+    # tiny: sand (vd, fixed action, 2 demonstrators, 5 learned methods and the ablation x 1 seed)
+    # + wood blocks (vd, general x2), 2 trials each
+    assert summary["trials"] == 4 and summary["trials_expected"] == 2 * (10 + 3)
     result = CliRunner().invoke(app, ["reproduce", "--summarize", "--out", str(tmp_path)])
     assert result.exit_code == 0, result.output
-    assert "4 of 22 trials" in " ".join(result.output.split())
+    assert "4 of 26 trials" in " ".join(result.output.split())
     assert json.loads((tmp_path / "evaluation_summary.json").read_text())["trials"] == 4
     with pytest.raises(ValueError, match="no reproduction's config.json"):
         summarize_evaluation(tmp_path / "evaluate")

@@ -409,44 +409,34 @@ class Pipeline:
         best = self.records["fixed_action"]["outputs"]["search"]
 
         def run(folder: Path) -> dict:
-            runs: dict = {}  # (terrain, method, train seed) -> (terrain, policy spec, train seed)
-            for terrain in c.training_terrains + c.held_out_terrains:
-                z = self.z_demo(terrain)
-                if self.wants("vertical_downward"):
-                    runs[(terrain, "vertical_downward", None)] = (terrain, {"kind": "baseline",
-                                                                            "name": "vertical_downward"}, None)
-                # The demonstrators run on the evaluation seeds too, so every comparison with
-                # them is paired: on a particle terrain the bed and contact point move a
-                # demonstrator's mean return by more than the methods differ (docs/data.md).
-                if terrain in c.training_terrains:
-                    if self.wants("fixed_action"):
-                        runs[(terrain, "fixed_action", None)] = (terrain, {"kind": "fixed",
-                                                                           "action": best[terrain]["best"]["action"]},
-                                                                 None)
-                    for source in DEMO_SOURCES if c.teleop_episodes else ("scripted",):
-                        if self.wants(f"demos_{source}"):
-                            runs[(terrain, f"demos_{source}", None)] = (terrain, {"kind": "demonstrator",
-                                                                                  "name": source}, None)
-                methods = [("general", None), ("general_finetuned", terrain)]
-                if terrain in c.training_terrains:
-                    methods = [("bc", terrain), ("iql", terrain), ("iql_finetuned", terrain)] + methods
-                for method, dir_terrain in (m for m in methods if self.wants(m[0])):
-                    for s in c.train_seeds:
-                        runs[(terrain, method, s)] = (terrain, checkpoint_spec(self.policy_dir(method, dir_terrain, s),
-                                                                               z), s)
-                for name in c.ablations:
-                    a = get_ablation(name)
-                    if a.kind == "iql" and terrain not in c.training_terrains:
-                        continue
-                    for s in c.train_seeds:
-                        if a.trains:
-                            path = self._ablation_dir(name, terrain if a.kind == "iql" else None, s)
-                            z_in = z if a.encoders else None
-                        else:  # the full policy's weights, with another z_demo
-                            path = self.policy_dir(a.kind, terrain if a.kind == "iql" else None, s)
-                            z_in = ([0.0] * len(z) if a.z_demo == "zero" else
-                                    self.z_demo(z_demo_donor(terrain, c.training_terrains)))
-                        runs[(terrain, name, s)] = (terrain, checkpoint_spec(path, z_in), s)
+            z_demos: dict = {}  # per terrain (each costs the encoders a pass over its demos)
+
+            def z(terrain: str) -> list[float]:
+                if terrain not in z_demos:
+                    z_demos[terrain] = self.z_demo(terrain)
+                return z_demos[terrain]
+
+            def spec(terrain: str, method: str, s: int | None) -> dict:
+                if method == "vertical_downward":
+                    return {"kind": "baseline", "name": "vertical_downward"}
+                if method == "fixed_action":
+                    return {"kind": "fixed", "action": best[terrain]["best"]["action"]}
+                if method.startswith("demos_"):
+                    return {"kind": "demonstrator", "name": method.removeprefix("demos_")}
+                if method not in c.ablations:
+                    return checkpoint_spec(self.policy_dir(method, None if method == "general" else terrain, s),
+                                           z(terrain))
+                a = get_ablation(method)
+                if a.trains:
+                    return checkpoint_spec(self._ablation_dir(method, terrain if a.kind == "iql" else None, s),
+                                           z(terrain) if a.encoders else None)
+                # The full policy's weights, with another z_demo.
+                other = ([0.0] * len(z(terrain)) if a.z_demo == "zero"
+                         else z(z_demo_donor(terrain, c.training_terrains)))
+                return checkpoint_spec(self.policy_dir(a.kind, terrain if a.kind == "iql" else None, s), other)
+
+            # (terrain, method, train seed) -> (terrain, policy spec, train seed)
+            runs = {cell: (cell[0], spec(*cell), cell[2]) for cell in self.evaluated_cells()}
             seeds = eval_seeds(c.eval_trials)
             # The trials the filmstrips show record their states: the pictures cost no second simulation.
             films = [k for k in self._filmstrip_cells() if k in runs]
@@ -463,6 +453,27 @@ class Pipeline:
                     "filmstrips": [[k[0], k[1], runs[k][1], str(states[k])] for k in films]}
 
         return self._stage("evaluate", key, run, intact=("cells.json",))
+
+    def evaluated_cells(self) -> list[tuple[str, str, int | None]]:
+        """Every cell the evaluate stage runs, (terrain, method or ablation, train seed; None for a
+        baseline or demonstrator), in the order it submits them."""
+        c = self.cfg
+        cells = []
+        for terrain in c.training_terrains + c.held_out_terrains:
+            training = terrain in c.training_terrains
+            if self.wants("vertical_downward"):
+                cells.append((terrain, "vertical_downward", None))
+            # The demonstrators run on the evaluation seeds too, so every comparison with
+            # them is paired: on a particle terrain the bed and contact point move a
+            # demonstrator's mean return by more than the methods differ (docs/data.md).
+            if training:
+                baselines = ["fixed_action"] + [f"demos_{s}" for s in (DEMO_SOURCES if c.teleop_episodes
+                                                                       else ("scripted",))]
+                cells += [(terrain, m, None) for m in baselines if self.wants(m)]
+            methods = ["bc", "iql", "iql_finetuned"] * training + ["general", "general_finetuned"]
+            methods += [n for n in c.ablations if training or get_ablation(n).kind != "iql"]
+            cells += [(terrain, m, s) for m in methods if self.wants(m) or m in c.ablations for s in c.train_seeds]
+        return cells
 
     def _filmstrip_cells(self) -> list[tuple[str, str, int | None]]:
         """The cells the filmstrips show, (terrain, method, train seed): on every terrain the
@@ -669,10 +680,7 @@ def summarize_evaluation(out: str | Path) -> dict:
             method, train_seed = parts[1], int(parts[3].removeprefix("seed"))
         trial = {k: v for k, v in row.items() if k != "task_key"}
         cells.setdefault(terrain, {}).setdefault(method, []).append({**trial, "train_seed": train_seed})
-    per_terrain = len(cfg.train_seeds)
-    demos = 2 if cfg.teleop_episodes else 1
-    expected = cfg.eval_trials * (len(cfg.training_terrains) * (1 + demos + 5 * per_terrain)
-                                  + len(cfg.held_out_terrains) * (1 + 2 * per_terrain))
+    expected = cfg.eval_trials * len(Pipeline(cfg, out).evaluated_cells())
     ordered = {t: {m: cell_stats(sorted(tr, key=lambda t: (t["train_seed"] or 0, t["seed"])))
                    for m, tr in sorted(row.items(), key=lambda kv: METHODS.index(kv[0])
                                        if kv[0] in METHODS else len(METHODS))}
