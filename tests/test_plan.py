@@ -65,6 +65,7 @@ def test_the_fixed_action_search_runs_beside_the_encoders_on_the_workers_they_le
     })
     plan = plan_run(out, (1, 2, 3), "cpu")
     assert plan["stages"]["ablations"]["predicted_s"]["2"] == 3.0  # a stage of the pipeline like the others
+    assert plan["stages"]["fixed_action"]["predicted_s"] == {"1": 6.0, "2": 6.0, "3": 3.0}  # on N - 1 workers
     assert plan["predicted_total_s"]["1"] == 6 + 8 + 3  # no worker to spare: one after the other
     assert plan["predicted_total_s"]["2"] == max(8, 6) + 3  # the search on the one worker left
     assert plan["predicted_total_s"]["3"] == max(8, 3) + 3  # on two

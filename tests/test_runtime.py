@@ -79,7 +79,7 @@ def test_tree_memory_counts_a_grandchild_that_getrusage_would_miss():
     grandchild = "import time; b = b'x' * (150 * 2**20); time.sleep(1.5)"  # 150 MB written, so resident
     child = f"import subprocess, sys; subprocess.run([sys.executable, '-c', {grandchild!r}], check=True)"
     before = _tree_memory_bytes() / 2**20
-    memory = TreeMemory(interval_s=0.1)
+    memory = TreeMemory(interval_s=0.1, max_overhead=1.0)  # every 0.1 s, however much a sample costs
     subprocess.run([sys.executable, "-c", child], check=True)
     peak = memory.stop()
     assert peak - before > 120, (before, peak)

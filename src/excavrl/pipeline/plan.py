@@ -125,15 +125,23 @@ def stage_costs(out: str | Path, durations: str = "cpu") -> list[StageCost]:
     return costs
 
 
+def stage_workers(costs: list[StageCost], name: str, workers: int) -> int:
+    """The workers stage `name` has in a run on `workers`: all of them, but for the fixed-action
+    search beside the encoders, which has those their training leaves."""
+    enc = next((c for c in costs if c.name == "encoders"), None)
+    if name == "fixed_action" and enc is not None and workers > enc.cpus:
+        return max(1, math.floor(workers - enc.cpus))
+    return workers
+
+
 def run_seconds(costs: list[StageCost], workers: int) -> float:
     """The run's wall seconds on `workers`: its stages in order, the fixed-action search beside the encoders."""
-    by_name = {c.name: c for c in costs}
-    total = sum(c.seconds(workers) for c in costs)
-    enc, fixed = by_name.get("encoders"), by_name.get("fixed_action")
-    if enc is not None and fixed is not None and workers > enc.cpus:
-        spare = max(1, math.floor(workers - enc.cpus))
-        total += max(enc.seconds(workers), fixed.seconds(spare)) - enc.seconds(workers) - fixed.seconds(workers)
-    return total
+    seconds = {c.name: c.seconds(stage_workers(costs, c.name, workers)) for c in costs}
+    enc = next((c for c in costs if c.name == "encoders"), None)
+    if "fixed_action" in seconds and enc is not None and workers > enc.cpus:
+        beside = max(seconds.pop("fixed_action"), seconds.pop("encoders"))
+        return beside + sum(seconds.values())
+    return sum(seconds.values())
 
 
 def _maps(out: Path) -> list[dict]:
@@ -152,11 +160,12 @@ def plan_run(out: str | Path, workers: tuple[int, ...] = DEFAULT_WORKERS, durati
     costs = stage_costs(out, durations)
     stages = {}
     for c in costs:
+        on = {str(n): stage_workers(costs, c.name, n) for n in workers}
         stages[c.name] = {
             "measured_s": c.measured_wall_s, "measured_workers": c.measured_workers, "resumed": c.resumed,
             "serial_s": c.serial_s, "tasks": sum(len(m.task_s) for m in c.maps),
             "task_s": sum(sum(m.task_s) for m in c.maps), "floor_s": c.floor_s(),
-            "predicted_s": {str(n): c.seconds(n) for n in workers}}
+            "predicted_s": {str(n): c.seconds(on[str(n)]) for n in workers}}
     total = {str(n): run_seconds(costs, n) for n in workers}
     walls = sum(sum(w or 0.0 for w in m["task_wall_s"]) for m in _maps(out))
     cpus = sum(sum(c or 0.0 for c in m["task_cpu_s"]) for m in _maps(out))
