@@ -125,20 +125,26 @@ def stage_costs(out: str | Path, durations: str = "cpu") -> list[StageCost]:
     return costs
 
 
+def _spare_beside_encoders(costs: list[StageCost], workers: int) -> int | None:
+    """The workers the encoders' training leaves the fixed-action search in a run on `workers`;
+    None where the two run one after the other (no encoders, no search, or no worker to spare)."""
+    names = {c.name: c for c in costs}
+    if "fixed_action" not in names or "encoders" not in names or workers <= names["encoders"].cpus:
+        return None
+    return max(1, math.floor(workers - names["encoders"].cpus))
+
+
 def stage_workers(costs: list[StageCost], name: str, workers: int) -> int:
     """The workers stage `name` has in a run on `workers`: all of them, but for the fixed-action
     search beside the encoders, which has those their training leaves."""
-    enc = next((c for c in costs if c.name == "encoders"), None)
-    if name == "fixed_action" and enc is not None and workers > enc.cpus:
-        return max(1, math.floor(workers - enc.cpus))
-    return workers
+    spare = _spare_beside_encoders(costs, workers) if name == "fixed_action" else None
+    return workers if spare is None else spare
 
 
 def run_seconds(costs: list[StageCost], workers: int) -> float:
     """The run's wall seconds on `workers`: its stages in order, the fixed-action search beside the encoders."""
     seconds = {c.name: c.seconds(stage_workers(costs, c.name, workers)) for c in costs}
-    enc = next((c for c in costs if c.name == "encoders"), None)
-    if "fixed_action" in seconds and enc is not None and workers > enc.cpus:
+    if _spare_beside_encoders(costs, workers) is not None:
         beside = max(seconds.pop("fixed_action"), seconds.pop("encoders"))
         return beside + sum(seconds.values())
     return sum(seconds.values())

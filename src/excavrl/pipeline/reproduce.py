@@ -470,7 +470,7 @@ class Pipeline:
                 baselines = ["fixed_action"] + [f"demos_{s}" for s in (DEMO_SOURCES if c.teleop_episodes
                                                                        else ("scripted",))]
                 cells += [(terrain, m, None) for m in baselines if self.wants(m)]
-            methods = ["bc", "iql", "iql_finetuned"] * training + ["general", "general_finetuned"]
+            methods = (["bc", "iql", "iql_finetuned"] if training else []) + ["general", "general_finetuned"]
             methods += [n for n in c.ablations if training or get_ablation(n).kind != "iql"]
             cells += [(terrain, m, s) for m in methods if self.wants(m) or m in c.ablations for s in c.train_seeds]
         return cells
