@@ -3,6 +3,7 @@
 import hashlib
 import os
 import stat
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -96,13 +97,27 @@ def test_tree_memory_waits_long_enough_that_sampling_stays_under_its_share_of_a_
 
 def test_versions_name_the_package_version_written_once():
     import tomllib
-    from pathlib import Path
 
     import excavrl
 
     pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
     assert "version" in pyproject["project"]["dynamic"] and "version" not in pyproject["project"]
     assert provenance.versions()["excavrl"] == excavrl.__version__
+
+
+def test_provenance_names_torch_and_the_cpus_vector_extensions():
+    """Trained weights depend on the torch build and the CPU's vector extensions (float sums in
+    another order), so a run's record names both."""
+    import torch
+
+    assert provenance.versions()["torch"] == torch.__version__
+    hw = provenance.hardware()
+    assert hw["usable_cores"] >= 1
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        flags = {f for line in cpuinfo.read_text().splitlines() if line.startswith("flags")
+                 for f in line.split(":", 1)[1].split()}
+        assert set(hw["simd"]) <= flags and ("avx2" in hw["simd"]) == ("avx2" in flags)
 
 
 def test_named_fields_reads_name_equals_json_and_names_what_is_wrong():

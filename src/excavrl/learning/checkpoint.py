@@ -34,7 +34,6 @@ import re
 import shutil
 import uuid
 import warnings
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -63,17 +62,6 @@ class DamagedCheckpointError(CheckpointError):
 
 class CheckpointWarning(UserWarning):
     """A damaged checkpoint was moved aside, or an unfinished write's leftover removed."""
-
-
-def versions() -> dict:
-    """The project's provenance versions plus the learning stack's."""
-    out = provenance.versions()
-    for pkg in ("torch", "safetensors"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = None
-    return out
 
 
 # --- module and optimiser state <-> flat tensors + JSON -------------------------------------
@@ -153,7 +141,7 @@ def write_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor], meta: d
     tmp.mkdir()  # normal permissions (the umask applies; mkdtemp's 0700 would survive the rename)
     try:
         save_file(tensors, str(tmp / WEIGHTS_FILE))
-        meta = {"format_version": FORMAT_VERSION, **meta, "versions": versions(),
+        meta = {"format_version": FORMAT_VERSION, **meta, "versions": provenance.versions(),
                 "weights_sha256": hashlib.sha256((tmp / WEIGHTS_FILE).read_bytes()).hexdigest(),
                 "tensors": _manifest(tensors)}
         with open(tmp / META_FILE, "w") as f:

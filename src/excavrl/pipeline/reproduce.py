@@ -46,7 +46,7 @@ from ..report.tables import METHODS
 from ..runtime.executor import current_executor, record_tasks
 from ..runtime.files import move_aside, read_json_record, short_hash, write_json_atomic
 from ..runtime.parallel import default_workers, run_tasks
-from ..runtime.provenance import CPUShare, TreeMemory, code_version, versions
+from ..runtime.provenance import CPUShare, TreeMemory, code_version, hardware, versions
 from .config import ReproduceConfig
 from .jobs import (
     EncoderJob,
@@ -532,7 +532,7 @@ class Pipeline:
         z_points, z_terrains, probe, products_probe, products_k = self._z_demo_points()
         beds = PenetrationConfig()
         results = {
-            "preset": c.preset, "config": c.to_dict(), "versions": versions(),
+            "preset": c.preset, "config": c.to_dict(), "versions": versions(), "hardware": hardware(),
             "terrains": {"training": list(c.training_terrains), "held_out": list(c.held_out_terrains)},
             "methods": [*c.methods, *c.ablations],
             "cells": {t: {m: {"n": len(tr), "trials": tr} for m, tr in row.items()} for t, row in cells.items()},
@@ -563,7 +563,8 @@ class Pipeline:
     def run(self) -> dict:
         self._refuse_another_preset()
         self.out.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(self.out / "config.json", {"config": self.cfg.to_dict(), "versions": versions()})
+        write_json_atomic(self.out / "config.json", {"config": self.cfg.to_dict(), "versions": versions(),
+                                                     "hardware": hardware()})
         t0 = time.perf_counter()
         self.data()
         beds = self._settle_evaluation_beds_meanwhile()

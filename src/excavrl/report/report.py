@@ -31,8 +31,9 @@ required, extra keys allowed and ignored):
       "resumed_stages": [str, ...],           # optional: stages that kept an earlier run's finished work
       "skipped_stages": [str, ...],           # optional: stages an earlier run had done (wall_time_s is its)
       "peak_rss_MB": float|null,              # the run's processes (pipeline and workers) together, PSS, MB
-      "stage_code": {stage: {"source_hash": str, "commit": str|null, "dirty": bool|null} | null}
+      "stage_code": {stage: {"source_hash": str, "commit": str|null, "dirty": bool|null} | null},
                                               # optional: the code version each stage was computed by
+      "hardware": {...}                       # optional: the CPU it ran on (runtime.provenance.hardware())
     }
 
 Numbers must be finite; forces and durations >= 0. Missing *inputs* (an empty
@@ -660,9 +661,15 @@ def render_markdown(results: dict, tables: list, claims: list[dict], figures: di
     out += [f"| {k} | {val} |" for k, val in _wall_rows(results)]
     out += ["", "## Skipped", ""]
     out += [f"- `{k}`: {val}" for k, val in skipped.items()] or ["Nothing was skipped."]
-    out += ["", "## Versions", "", "```json", _json_block(results["versions"]), "```", "",
+    out += ["", "## Versions", "", "```json", _json_block(_versions(results)), "```", "",
             "## Configuration", "", "```json", _json_block(results["config"]), "```", ""]
     return "\n".join(out)
+
+
+def _versions(results: dict) -> dict:
+    """The versions, and the hardware where recorded: the same code and packages on another CPU
+    may train other weights (its vector extensions order the float sums)."""
+    return {**results["versions"], **({"hardware": results["hardware"]} if "hardware" in results else {})}
 
 
 _CSS = """body{font-family:system-ui,sans-serif;max-width:1300px;margin:2em auto;padding:0 1em;color:#222}
@@ -711,7 +718,7 @@ def render_html(results: dict, tables: list, claims: list[dict], figures: dict[s
     out += ["</tbody></table>", "<h2>Skipped</h2>"]
     out += ["<ul>" + "".join(f"<li><code>{e(k)}</code>: {e(val)}</li>" for k, val in skipped.items()) + "</ul>"
             if skipped else "<p>Nothing was skipped.</p>"]
-    out += ["<h2>Versions</h2>", f"<pre>{e(_json_block(results['versions']))}</pre>",
+    out += ["<h2>Versions</h2>", f"<pre>{e(_json_block(_versions(results)))}</pre>",
             "<h2>Configuration</h2>", f"<pre>{e(_json_block(results['config']))}</pre>", "</body></html>", ""]
     return "\n".join(out)
 

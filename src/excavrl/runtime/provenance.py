@@ -16,11 +16,13 @@ from .files import short_hash, write_atomic, write_json_atomic  # noqa: F401
 
 
 def versions() -> dict:
+    """The package versions a result was computed with (torch's too: on another build the float
+    sums of a training come in another order), and the git commit."""
     from .. import __version__
 
     out = {"python": platform.python_version(), "platform": platform.platform(),
            "excavrl": __version__}  # the code that ran (an installed copy's metadata may be another)
-    for pkg in ("mujoco", "gymnasium", "numpy"):
+    for pkg in ("mujoco", "gymnasium", "numpy", "torch", "safetensors"):
         try:
             out[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
@@ -55,15 +57,21 @@ def code_version() -> dict:
 
 
 def hardware() -> dict:
-    """The machine a timing was taken on: CPU model, cores this process may use, memory."""
-    model = platform.processor() or None
+    """The machine a timing or a result was taken on: CPU model, the vector extensions its
+    numerical libraries may dispatch on (a CPU without AVX-512 sums a training's floats in
+    another order), cores this process may use, memory."""
+    model, simd = None, None
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
+        first_cpu = Path("/proc/cpuinfo").read_text().split("\n\n")[0]
+        pairs = (line.split(":", 1) for line in first_cpu.splitlines() if ":" in line)
+        fields = {k.strip(): v.strip() for k, v in pairs}
+        model = fields.get("model name")
+        if "flags" in fields:
+            flags = set(fields["flags"].split())
+            simd = [f for f in ("avx", "avx2", "fma", "avx512f", "avx512_bf16", "amx_tile") if f in flags]
     except OSError:
         pass
+    model = model or platform.processor() or None
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
@@ -72,7 +80,7 @@ def hardware() -> dict:
         mem_gb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 1e9
     except (ValueError, OSError, AttributeError):
         mem_gb = None
-    return {"cpu_model": model, "usable_cores": cores, "machine": platform.machine(),
+    return {"cpu_model": model, "simd": simd, "usable_cores": cores, "machine": platform.machine(),
             "memory_GB": None if mem_gb is None else round(mem_gb, 1)}
 
 
