@@ -14,6 +14,10 @@ What each one asks:
                            did not jam (one jammed demo sets the reference's range)
     iql_no_reward_scale    per-terrain IQL with rewards unscaled
     general_unjammed_scale the general policy with the unjammed reward scale
+    iql_prior_latent_scale per-terrain IQL with z_t and z_demo on their prior's unit scale
+                           instead of standardised by its one terrain's data (where z_demo's
+                           spread is only the demo subsets' noise)
+    general_prior_latent_scale  the general policy with the latents on the prior's scale
     general_zero_z_demo    the general policy's own weights given z_demo = 0 (the prior's
                            mean: no terrain information): how much the policy depends on
                            z_demo (zero lies off the terrains' z_demo it was trained on)
@@ -55,6 +59,8 @@ ABLATIONS = {a.name: a for a in (
     Ablation("iql_unjammed_scale", "iql", iql={"reward_scaling": "unjammed_range"}),
     Ablation("iql_no_reward_scale", "iql", iql={"reward_scaling": "none"}),
     Ablation("general_unjammed_scale", "general", iql={"reward_scaling": "unjammed_range"}),
+    Ablation("iql_prior_latent_scale", "iql", iql={"latent_scaling": "prior"}),
+    Ablation("general_prior_latent_scale", "general", iql={"latent_scaling": "prior"}),
     Ablation("general_zero_z_demo", "general", z_demo="zero"),
     Ablation("general_other_z_demo", "general", z_demo="other_terrain"),
 )}

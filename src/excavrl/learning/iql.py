@@ -70,6 +70,12 @@ class IQLConfig:
     # 1000 / return range (the reference), the same over the trajectories that did not jam
     # (one jammed demo's penalty sets the reference's range: `dataset_reward_scale`), or 1.
     reward_scaling: Literal["trajectory_range", "unjammed_range", "none"] = "trajectory_range"
+    # How s carries the encoders' latents: "data" standardises z_t and z_demo with the training
+    # data's statistics like the context; "prior" leaves them on their prior's unit scale. On one
+    # terrain z_demo varies only with the random subset of demos it is drawn from (std 0.01-0.09
+    # per dimension against 0.2-0.6 across terrains), so "data" blows that noise up to unit
+    # variance: a code that names each training episode (docs/learning.md, "z_demo on one terrain").
+    latent_scaling: Literal["data", "prior"] = "data"
     adam: Literal["fused", "foreach", "for-loop"] = "fused"  # torch.optim.Adam implementation (same math)
     # torch.compile the update (same math, fused kernels): ~15% more updates/s in bench_train,
     # after 10-90 s of compilation; needs a C++ compiler at run time.
@@ -98,6 +104,7 @@ class IQLConfig:
             "steps": (self.steps >= 0, ">= 0"),
             "actor_schedule": (self.actor_schedule in ("cosine", "constant"), "'cosine' or 'constant'"),
             "reward_scaling": (self.reward_scaling in REWARD_SCALINGS, " or ".join(map(repr, REWARD_SCALINGS))),
+            "latent_scaling": (self.latent_scaling in ("data", "prior"), "'data' or 'prior'"),
             "adam": (self.adam in ("fused", "foreach", "for-loop"), "'fused', 'foreach' or 'for-loop'"),
             "compile": (isinstance(self.compile, bool), "True or False"),
             "seed": (self.seed >= 0, ">= 0"),

@@ -43,15 +43,20 @@ class Normalizer:
             raise ValueError(f"Normalizer: every std must be finite and > 0, got {self.std}.")
 
     @classmethod
-    def fit(cls, data: np.ndarray, names: Sequence[str], min_std: float = 1e-6) -> Normalizer:
-        """Statistics of `data` (N, D) over its rows."""
+    def fit(cls, data: np.ndarray, names: Sequence[str], min_std: float = 1e-6,
+            unscaled: Sequence[str] = ()) -> Normalizer:
+        """Statistics of `data` (N, D) over its rows; the channels named in `unscaled` keep
+        mean 0 and std 1 (passed as they are)."""
         data = np.asarray(data, dtype=np.float64)
         if data.ndim != 2 or data.shape[1] != len(names) or len(data) == 0:
             raise ValueError(f"Normalizer.fit: data has shape {data.shape}, expected (N>0, {len(names)}) "
                              f"for channels {tuple(names)}.")
-        mean = data.mean(0)
+        if unknown := sorted(set(unscaled) - set(names)):
+            raise ValueError(f"Normalizer.fit: unscaled channels {unknown} are not among {tuple(names)}.")
+        keep = np.array([n in set(unscaled) for n in names], dtype=bool)
+        mean = np.where(keep, 0.0, data.mean(0))
         std = data.std(0)
-        std = np.where(std < min_std, 1.0, std)
+        std = np.where(keep | (std < min_std), 1.0, std)
         return cls(tuple(float(m) for m in mean), tuple(float(s) for s in std), tuple(names))
 
     @classmethod

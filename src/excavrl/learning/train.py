@@ -351,7 +351,8 @@ def _train_policy(algo: str, episodes: Sequence[Episode], out_dir: str | Path, c
     names = observation_names(encoders)
     returns = [ep.episode_return for ep in episodes]
     scale = dataset_reward_scale(episodes, getattr(cfg, "reward_scaling", "none"))  # BC: none
-    obs_norm = Normalizer.fit(data.obs, names)
+    latents = encoders.z_names if encoders is not None and getattr(cfg, "latent_scaling", "data") == "prior" else ()
+    obs_norm = Normalizer.fit(data.obs, names, unscaled=latents)
     act_norm = Normalizer.fit(data.act, ACT_NAMES)
     agent_cls, _ = _AGENTS[algo]
     agent = agent_cls(names, ACT_NAMES, cfg, obs_norm, scale)

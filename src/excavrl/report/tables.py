@@ -55,6 +55,8 @@ METHOD_LABELS = {
     "iql_unjammed_scale": "π_j, unjammed reward scale",
     "iql_no_reward_scale": "π_j, unscaled rewards",
     "general_unjammed_scale": "π̄, unjammed reward scale",
+    "iql_prior_latent_scale": "π_j, latents on the prior's scale",
+    "general_prior_latent_scale": "π̄, latents on the prior's scale",
     "general_zero_z_demo": "π̄, z_demo zeroed",
     "general_other_z_demo": "π̄, another terrain's z_demo",
 }
