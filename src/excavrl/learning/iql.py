@@ -72,7 +72,7 @@ class IQLConfig:
     reward_scaling: Literal["trajectory_range", "unjammed_range", "none"] = "trajectory_range"
     # How s carries the encoders' latents: "data" standardises z_t and z_demo with the training
     # data's statistics like the context; "prior" leaves them on their prior's unit scale. On one
-    # terrain z_demo varies only with the random subset of demos it is drawn from (std 0.01-0.09
+    # terrain z_demo varies only with the random subset of demos it is drawn from (std 0.01-0.16
     # per dimension against 0.2-0.6 across terrains), so "data" blows that noise up to unit
     # variance: a code that names each training episode (docs/learning.md, "z_demo on one terrain").
     latent_scaling: Literal["data", "prior"] = "data"
