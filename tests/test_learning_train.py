@@ -187,16 +187,20 @@ def test_prior_latent_scaling_passes_the_latents_as_they_are_and_the_policy_runs
     """latent_scaling="prior": z_t and z_demo keep mean 0 and std 1 in the policy's normaliser
     (the context is standardised as before), and the loaded policy feeds the actor exactly that."""
     agent = train_iql(episodes, tmp_path, dataclasses.replace(IQL, latent_scaling="prior"), encoders=encoders)
-    data = agent.obs_norm
-    by_name = dict(zip(data.names, zip(data.mean, data.std, strict=True), strict=True))
-    assert all(by_name[z] == (0.0, 1.0) for z in encoders.z_names)
-    assert any(by_name[c][1] != 1.0 for c in data.names if c not in encoders.z_names)
+    z = encoders.z_names
+
+    def stats(norm):
+        return dict(zip(norm.names, zip(norm.mean, norm.std, strict=True), strict=True))
+
+    prior = stats(agent.obs_norm)
+    assert all(prior[name] == (0.0, 1.0) for name in z)
+    assert any(prior[c][1] != 1.0 for c in agent.obs_norm.names if c not in z)
     policy = load_policy(tmp_path, terrain="soft")
     policy.reset(np.random.default_rng(0))
     s = policy.observation(episodes[0].observations[0])
-    np.testing.assert_array_equal(agent.obs_norm.normalize(s)[-len(encoders.z_names):], s[-len(encoders.z_names):])
-    default = train_iql(episodes, tmp_path / "data", IQL, encoders=encoders).obs_norm
-    assert default.std != data.std  # "data" standardises the latents too
+    np.testing.assert_array_equal(agent.obs_norm.normalize(s)[-len(z):], s[-len(z):])
+    default = stats(train_iql(episodes, tmp_path / "data", IQL, encoders=encoders).obs_norm)
+    assert any(default[name] != (0.0, 1.0) for name in z)  # "data" standardises the latents too
 
 
 def test_normalizer_refuses_unscaled_channels_it_does_not_have():

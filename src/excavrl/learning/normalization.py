@@ -51,9 +51,10 @@ class Normalizer:
         if data.ndim != 2 or data.shape[1] != len(names) or len(data) == 0:
             raise ValueError(f"Normalizer.fit: data has shape {data.shape}, expected (N>0, {len(names)}) "
                              f"for channels {tuple(names)}.")
-        if unknown := sorted(set(unscaled) - set(names)):
+        unscaled = set(unscaled)
+        if unknown := sorted(unscaled - set(names)):
             raise ValueError(f"Normalizer.fit: unscaled channels {unknown} are not among {tuple(names)}.")
-        keep = np.array([n in set(unscaled) for n in names], dtype=bool)
+        keep = np.array([n in unscaled for n in names], dtype=bool)
         mean = np.where(keep, 0.0, data.mean(0))
         std = data.std(0)
         std = np.where(keep | (std < min_std), 1.0, std)

@@ -56,10 +56,14 @@ def code_version() -> dict:
     return out
 
 
+# The x86 vector extensions torch's CPU kernels choose their code paths by: two CPUs that
+# differ in them may sum a training's floats in another order (docs/executors.md).
+SIMD_FLAGS = ("avx", "avx2", "fma", "avx512f", "avx512_bf16", "amx_tile")
+
+
 def hardware() -> dict:
-    """The machine a timing or a result was taken on: CPU model, the vector extensions its
-    numerical libraries may dispatch on (a CPU without AVX-512 sums a training's floats in
-    another order), cores this process may use, memory."""
+    """The machine a timing or a result was taken on: CPU model, which of `SIMD_FLAGS` it has,
+    cores this process may use, memory."""
     model, simd = None, None
     try:
         first_cpu = Path("/proc/cpuinfo").read_text().split("\n\n")[0]
@@ -68,7 +72,7 @@ def hardware() -> dict:
         model = fields.get("model name")
         if "flags" in fields:
             flags = set(fields["flags"].split())
-            simd = [f for f in ("avx", "avx2", "fma", "avx512f", "avx512_bf16", "amx_tile") if f in flags]
+            simd = [f for f in SIMD_FLAGS if f in flags]
     except OSError:
         pass
     model = model or platform.processor() or None
